@@ -1,0 +1,173 @@
+"""The ``qbfd`` command: one entry point, one subcommand per job.
+
+Subcommands import their modules lazily, so ``qbfd --help`` and a quick
+``qbfd model check`` do not pay for zenoh or numpy start-up they do not use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Sequence
+
+from common.errors import QbfdError
+
+EXIT_OK = 0
+EXIT_FAILURE = 1  # the job ran and found a problem (e.g. tests of a model)
+EXIT_USAGE = 2  # bad input: flags, files, models, traces
+
+
+def _key_value(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        return name, float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a number") from None
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def _err(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------ model
+def cmd_model_check(args: argparse.Namespace) -> int:
+    from common.model import load_any
+
+    loaded = load_any(args.file)
+    if loaded.spec is not None:
+        spec = loaded.spec
+        print(
+            f"{loaded.source}: ok: model {spec.model.name!r}, states {list(spec.states)}, "
+            f"observations {list(spec.observations)}"
+        )
+        if spec.needs_baseline:
+            print(f"  baseline learned during warm-up for: {list(spec.needs_baseline)}")
+    else:
+        m = loaded.compiled
+        assert m is not None
+        print(f"{loaded.source}: ok: compiled model, states {list(m.states)}, observations {list(m.observation_names)}")
+    return EXIT_OK
+
+
+def cmd_model_compile(args: argparse.Namespace) -> int:
+    from common.model import Baseline, load_any
+
+    loaded = load_any(args.file)
+    baseline = None
+    if args.baseline:
+        baseline = Baseline()
+        baseline.add(dict(args.baseline))
+    result = loaded.compile(baseline)
+    for name, why in result.dropped.items():
+        _err(f"note: observation {name!r} left out: {why} (give --baseline {name}=VALUE)")
+    print(result.model.to_json(indent=2))
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------- replay
+def cmd_replay(args: argparse.Namespace) -> int:
+    from common.model import load_any
+    from diagnoser.replay import replay
+
+    loaded = load_any(args.model)
+    source = args.trace
+    handle = sys.stdin if source == "-" else open(source, encoding="utf-8")
+    try:
+        for result in replay(
+            loaded,
+            handle,
+            source=source,
+            slice_seconds=args.slice,
+            warmup=args.warmup,
+            notify=lambda m: _err(f"replay: {m}"),
+        ):
+            sys.stdout.write(json.dumps(result) + "\n")
+    finally:
+        if handle is not sys.stdin:
+            handle.close()
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="qbfd",
+        description="Runtime failure detection and diagnosis for robot software components.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    model = sub.add_parser("model", help="check or compile a cause-effect model file")
+    msub = model.add_subparsers(dest="model_command", metavar="ACTION")
+    msub.required = True
+    check = msub.add_parser("check", help="validate a model file (TOML) or a compiled model (JSON)")
+    check.add_argument("file", help="model file, compiled JSON, or a built-in name such as 'generic'")
+    check.set_defaults(func=cmd_model_check)
+    comp = msub.add_parser("compile", help="print the compiled DBN as JSON (format qbfd-compiled/1)")
+    comp.add_argument("file", help="model file or a built-in name such as 'generic'")
+    comp.add_argument(
+        "--baseline",
+        metavar="NAME=VALUE",
+        type=_key_value,
+        action="append",
+        default=[],
+        help="baseline of a baseline-relative observation (repeatable)",
+    )
+    comp.set_defaults(func=cmd_model_compile)
+
+    rep = sub.add_parser("replay", help="run the filter over a recorded trace (JSON lines)")
+    rep.add_argument("--model", required=True, help="model file, compiled JSON, or built-in name")
+    rep.add_argument("--trace", required=True, help="trace file (JSON lines), '-' for stdin")
+    rep.add_argument("--slice", type=_positive, default=None, metavar="S", help="group lines into slices of S seconds")
+    rep.add_argument(
+        "--warmup",
+        type=_non_negative,
+        default=30.0,
+        metavar="S",
+        help="seconds of normal operation to learn a baseline from (default 30)",
+    )
+    rep.set_defaults(func=cmd_replay)
+
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or EXIT_OK)
+    except QbfdError as exc:
+        _err(f"qbfd: error: {exc}")
+        return EXIT_USAGE
+    except OSError as exc:
+        _err(f"qbfd: error: {exc}")
+        return EXIT_USAGE
+    except BrokenPipeError:
+        return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

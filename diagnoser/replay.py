@@ -1,0 +1,178 @@
+"""Offline replay: run a filter over a recorded trace, line by line.
+
+A trace is JSON lines ``{"t": <seconds>, "obs": {name: value, ...}}``; other
+keys (``"truth"``, ...) are ignored. By default every line is one time
+slice: one predict step and one update step. With ``slice_seconds`` lines are
+grouped into slices of that length instead: the latest value of each
+observation in a slice counts and an empty slice is a pure predict step.
+
+A model whose bins are relative to a baseline learns it from the first
+``warmup`` seconds of the trace, as the live diagnoser does: those lines (or
+slices) are reported with ``"warmup": true`` and the prior belief, and
+filtering starts from the prior at the first line after the warm-up.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+
+from common.compiled import CompiledModel
+from common.errors import TraceError
+from common.model import Baseline, LoadedModel
+from diagnoser.dbn import QbfdFilter, decide
+
+
+@dataclass(frozen=True)
+class TraceLine:
+    """One validated line of a trace."""
+
+    lineno: int
+    t: float
+    obs: dict[str, float]  # only present, finite values
+
+
+def _number(value: Any) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool):  # JSON true/false, e.g. "alive"
+        return 1.0 if value else 0.0
+    if isinstance(value, (int, float)):
+        return float(value)
+    raise TypeError(type(value).__name__)
+
+
+def parse_trace(lines: Iterable[str], known: Iterable[str], source: str = "<trace>") -> Iterator[TraceLine]:
+    """Validate trace lines; the first bad one raises :class:`TraceError` naming its number.
+
+    ``null`` is an explicitly missing value; NaN and inf are errors (a sensor
+    reading cannot be either, and JSON has no such numbers).
+    """
+    known = set(known)
+    last_t = -math.inf
+    for lineno, text in enumerate(lines, start=1):
+        if not text.strip():
+            continue
+        try:
+            record = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise TraceError(source, lineno, f"not JSON: {exc.msg} at column {exc.colno}") from None
+        if not isinstance(record, dict):
+            raise TraceError(source, lineno, f"expected an object, got {type(record).__name__}")
+        t = record.get("t")
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+            raise TraceError(source, lineno, f"'t' must be a finite number of seconds, got {t!r}")
+        if t < last_t:
+            raise TraceError(source, lineno, f"'t' goes backwards: {t} after {last_t}")
+        last_t = float(t)
+        obs = record.get("obs", {})
+        if not isinstance(obs, dict):
+            raise TraceError(source, lineno, f"'obs' must be an object, got {type(obs).__name__}")
+        values: dict[str, float] = {}
+        for name, raw in obs.items():
+            if name not in known:
+                raise TraceError(source, lineno, f"unknown observation {name!r} (the model has {sorted(known)})")
+            try:
+                value = _number(raw)
+            except TypeError as exc:
+                raise TraceError(source, lineno, f"obs.{name}: expected a number, got {exc}") from None
+            if value is None:
+                continue
+            if not math.isfinite(value):
+                raise TraceError(source, lineno, f"obs.{name}: non-finite value {raw!r}")
+            values[name] = value
+        yield TraceLine(lineno, float(t), values)
+
+
+def _slices(trace: Iterator[TraceLine], slice_seconds: float) -> Iterator[tuple[float, dict[str, float]]]:
+    """Group lines into consecutive slices [t0 + kS, t0 + (k+1)S), empty ones included."""
+    start: float | None = None
+    k = 0
+    current: dict[str, float] = {}
+    for line in trace:
+        if start is None:
+            start = line.t
+        index = int((line.t - start) // slice_seconds)
+        while k < index:
+            yield start + k * slice_seconds, current
+            current = {}
+            k += 1
+        current.update(line.obs)  # the latest value of each observation counts
+    if start is not None:
+        yield start + k * slice_seconds, current
+
+
+def _output(t: float, model: CompiledModel, belief: np.ndarray, warmup: bool) -> dict[str, Any]:
+    d = decide(model, belief)
+    out: dict[str, Any] = {
+        "t": t,
+        "posterior": d.posterior,
+        "p_failure": d.p_failure,
+        "detection": d.detection,
+        "diagnosis": d.diagnosis,
+    }
+    if warmup:
+        out["warmup"] = True
+    return out
+
+
+def replay(
+    loaded: LoadedModel,
+    lines: Iterable[str],
+    *,
+    source: str = "<trace>",
+    slice_seconds: float | None = None,
+    warmup: float = 30.0,
+    notify: Callable[[str], None] = lambda msg: None,
+) -> Iterator[dict[str, Any]]:
+    """Yield one result per line (or per slice), as ``qbfd replay`` prints them."""
+    if loaded.compiled is not None:
+        known = loaded.compiled.observation_names
+    else:
+        assert loaded.spec is not None
+        known = tuple(loaded.spec.observations)
+    trace = parse_trace(lines, known, source)
+    if slice_seconds is None:
+        steps: Iterator[tuple[float, dict[str, float]]] = ((ln.t, ln.obs) for ln in trace)
+    else:
+        steps = _slices(trace, slice_seconds)
+
+    needs_baseline = bool(loaded.needs_baseline)
+    filt: QbfdFilter | None = None
+    if not needs_baseline:
+        filt = QbfdFilter(loaded.compile().model)
+    else:
+        notify(
+            f"model {loaded.source} has bins relative to a baseline ({', '.join(loaded.needs_baseline)}): "
+            f"learning it from the first {warmup:g} s of the trace"
+        )
+    baseline = Baseline()
+    t0: float | None = None
+    prior_model: CompiledModel | None = None
+    for t, evidence in steps:
+        if t0 is None:
+            t0 = t
+        if filt is None:
+            if t < t0 + warmup:
+                baseline.add(evidence)
+                if prior_model is None:
+                    # any compile gives the states and prior; bins are not used
+                    prior_model = loaded.compile(None).model
+                yield _output(t, prior_model, prior_model.prior, warmup=True)
+                continue
+            result = loaded.compile(baseline)
+            summary = ", ".join(f"{n}={v:.4g} (n={baseline.count(n)})" for n, v in baseline.summary().items())
+            notify(f"baseline learned at t={t:g}: {summary or 'nothing seen'}")
+            for name, why in result.dropped.items():
+                notify(f"observation {name!r} left out of the model: {why}")
+            filt = QbfdFilter(result.model)
+        filt.predict()
+        if evidence:
+            filt.update(evidence)
+        yield _output(t, filt.model, filt.belief, warmup=False)
+    if filt is None and t0 is not None:
+        notify(f"the trace ended within the {warmup:g} s warm-up: no baseline, nothing diagnosed")
