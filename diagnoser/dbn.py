@@ -60,6 +60,50 @@ def decide(model: CompiledModel, belief: np.ndarray) -> Decision:
     )
 
 
+class TransitionPower:
+    """The one-slice transition raised to a real number of slices, T^x.
+
+    The live service steps a component whenever evidence arrives, so the
+    elapsed time is rarely a whole number of slices. T is diagonalised once
+    (T = V diag(λ) V⁻¹) and T^x = V diag(λ^x) V⁻¹. The eq. (14) chain is a star
+    around the ok state, hence reversible, so its eigenvalues are real; with
+    per-slice probabilities below one half they are also positive and λ^x is
+    well defined. For a matrix where that fails (complex or non-positive
+    eigenvalues, possible in a hand-written compiled model) x is rounded to
+    whole slices, which is exact at integers and never invents probability.
+    """
+
+    def __init__(self, transition: np.ndarray):
+        self.transition = np.asarray(transition, dtype=float)
+        eigvals, eigvecs = np.linalg.eig(self.transition)
+        self.fractional = bool(
+            np.all(np.abs(eigvals.imag) < 1e-12) and np.all(eigvals.real > 1e-12)
+        )
+        if self.fractional:
+            self._eigvals = eigvals.real
+            self._v = eigvecs.real
+            self._v_inv = np.linalg.inv(self._v)
+
+    def matrix(self, slices: float) -> np.ndarray:
+        """T^slices (a stochastic matrix; rows renormalised against round-off)."""
+        if slices == 1.0:
+            return self.transition
+        if not self.fractional or float(slices).is_integer():
+            return np.linalg.matrix_power(self.transition, max(0, int(round(slices))))
+        m = (self._v * self._eigvals**slices) @ self._v_inv
+        m = np.clip(m, 0.0, None)
+        return m / m.sum(axis=1, keepdims=True)
+
+    def apply(self, belief: np.ndarray, slices: np.ndarray) -> np.ndarray:
+        """Rows of ``belief`` (m, S) each advanced by its own number of slices (m,)."""
+        slices = np.asarray(slices, dtype=float)
+        if not self.fractional:
+            return np.stack([b @ self.matrix(x) for b, x in zip(belief, slices)])
+        out = ((belief @ self._v) * self._eigvals[None, :] ** slices[:, None]) @ self._v_inv
+        out = np.clip(out, 0.0, None)
+        return out / out.sum(axis=1, keepdims=True)
+
+
 class QbfdFilter:
     """Exact forward filter of one component.
 
@@ -85,10 +129,16 @@ class QbfdFilter:
         self.rejected_updates = 0
         # belief @ T is transitionᵀ · belief: row i of T is where state i goes
         self._transition = model.transition.astype(float)
+        self._power: TransitionPower | None = None  # built on first fractional step
 
-    def predict(self) -> None:
-        """Advance one time slice: belief ← transitionᵀ · belief."""
-        self.belief = self.belief @ self._transition
+    def predict(self, slices: float = 1.0) -> None:
+        """Advance ``slices`` time slices: belief ← (T^slices)ᵀ · belief."""
+        if slices == 1.0:
+            self.belief = self.belief @ self._transition
+        else:
+            if self._power is None:
+                self._power = TransitionPower(self._transition)
+            self.belief = self.belief @ self._power.matrix(slices)
         self.steps += 1
 
     def update(self, evidence: Mapping[str, float]) -> None:
@@ -111,9 +161,9 @@ class QbfdFilter:
             return
         self.belief = posterior / total
 
-    def step(self, evidence: Mapping[str, float] | None = None) -> Decision:
-        """One slice: predict, then update with ``evidence`` (None: predict only)."""
-        self.predict()
+    def step(self, evidence: Mapping[str, float] | None = None, slices: float = 1.0) -> Decision:
+        """Predict over ``slices`` slices, then update with ``evidence`` (None: predict only)."""
+        self.predict(slices)
         if evidence:
             self.update(evidence)
         return self.decision()

@@ -1,0 +1,98 @@
+"""The one shape of every diagnosis method.
+
+A plug-in is built from a compiled cause-effect model and its settings
+(validated at construction: a bad setting stops start-up, not the first
+estimate), then stepped: each step takes the evidence present (or none) and
+the time elapsed since the previous step, and returns an estimate. The live
+service steps a component as soon as an observation arrives, so ``dt`` is
+any positive number of seconds, not a whole time slice.
+
+Plug-ins are pure: they never touch zenoh, clocks or files. The service owns
+timing, staleness, error counting and isolation of a plug-in that raises.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar, Mapping
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from common.compiled import CompiledModel
+from common.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class PluginEstimate:
+    """What a plug-in concludes after one step.
+
+    ``posterior`` maps every state of the model to its probability (a crisp
+    method puts 1 on its decision); ``p_failure`` is P(any failure state);
+    ``detection`` is ``"ok"`` or ``"failure"``; ``diagnosis`` the MAP root cause
+    (the model's ok state when none).
+    """
+
+    posterior: dict[str, float]
+    p_failure: float
+    detection: str
+    diagnosis: str
+
+
+class PluginSettings(BaseModel):
+    """Base of every plug-in's settings: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class DiagnosisPlugin:
+    """Base class of the diagnosis methods.
+
+    Subclasses set ``name`` and ``Settings`` and implement :meth:`step`;
+    ``snapshot``/``restore`` are optional (the default refuses, so a service
+    never silently restores a plug-in to a wrong state).
+    """
+
+    name: ClassVar[str] = ""
+    Settings: ClassVar[type[PluginSettings]] = PluginSettings
+
+    def __init__(self, model: CompiledModel, settings: Mapping[str, Any] | None = None):
+        self.model = model
+        try:
+            self.settings = self.Settings.model_validate(dict(settings or {}))
+        except ValidationError as exc:
+            problems = "; ".join(
+                f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']} (value: {e.get('input')!r})"
+                for e in exc.errors()
+            )
+            raise ConfigError(f"plug-in {self.name!r}: invalid settings: {problems}") from None
+
+    @property
+    def states(self) -> tuple[str, ...]:
+        return self.model.states
+
+    def step(self, evidence: Mapping[str, float] | None, dt: float) -> PluginEstimate:
+        """Advance by ``dt`` seconds and take ``evidence`` into account (None: no evidence)."""
+        raise NotImplementedError
+
+    def slices(self, dt: float) -> float:
+        """``dt`` seconds as a number of the model's time slices (never negative)."""
+        return max(0.0, float(dt)) / self.model.slice_seconds
+
+    def snapshot(self) -> dict[str, Any]:
+        raise NotImplementedError(f"plug-in {self.name!r} cannot snapshot its state")
+
+    def restore(self, snapshot: Mapping[str, Any]) -> None:
+        raise NotImplementedError(f"plug-in {self.name!r} cannot restore a snapshot")
+
+
+def estimate_from_posterior(states: tuple[str, ...], posterior: Mapping[str, float]) -> PluginEstimate:
+    """MAP detection (eq. 10; a tie raises the alarm) and diagnosis of a posterior."""
+    p_ok = float(posterior.get(states[0], 0.0))
+    p_failure = min(1.0, max(0.0, 1.0 - p_ok))
+    diagnosis = max(states, key=lambda s: posterior.get(s, 0.0))
+    return PluginEstimate(
+        posterior={s: float(posterior.get(s, 0.0)) for s in states},
+        p_failure=p_failure,
+        detection="failure" if p_failure >= 0.5 else "ok",
+        diagnosis=diagnosis,
+    )
