@@ -1,0 +1,394 @@
+"""The wire schema of qbfd: what travels on each key, and its msgpack codec.
+
+Every message is a msgpack map holding one of the models below, with a schema
+version ``v`` so that a receiver can tell a newer message from a broken one.
+The payloads come from other processes and other robots, so decoding treats
+them as untrusted: :func:`decode` and friends either return a valid model or
+raise :class:`~common.errors.DecodeError` naming the field and the bad value,
+and never any other exception.
+
+Validation is strict (pydantic strict mode): a ``seq`` must be an int, not
+``1.0`` or ``"1"``, and a bool is never a number, so ``True`` is refused as a
+metric value or a time instead of silently becoming ``1.0``.  Ints are accepted
+wherever a float is expected.  Non-finite floats are refused everywhere.
+
+On the wire ``v`` is required, even though it defaults to 1 when a model is
+built in Python: a message without a version is refused, not guessed.
+"""
+
+from __future__ import annotations
+
+import math
+import reprlib
+from collections.abc import Callable
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgpack
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from common.errors import DecodeError, InvalidNameError
+from common.keys import NAME_PATTERN, validate_name
+
+__all__ = [
+    "MAX_MESSAGE_BYTES",
+    "MAX_METRICS",
+    "SCHEMA_VERSION",
+    "Detection",
+    "Estimate",
+    "FleetState",
+    "Kind",
+    "Level",
+    "Message",
+    "Observation",
+    "RobotState",
+    "decode",
+    "decode_estimate",
+    "decode_fleet_state",
+    "decode_observation",
+    "decode_observation_fast",
+    "decode_robot_state",
+    "encode",
+]
+
+SCHEMA_VERSION = 1
+MAX_MESSAGE_BYTES = 64 * 1024
+MAX_METRICS = 64
+_MAX_UINT64 = 2**64 - 1  # the largest int msgpack can carry
+_POSTERIOR_TOLERANCE = 1e-6
+
+
+def _name_check(what: str) -> Callable[[str], str]:
+    """Adapt :func:`validate_name` into a pydantic validator for ``what`` names."""
+
+    def check(value: str) -> str:
+        try:
+            return validate_name(value, what)
+        except InvalidNameError as exc:
+            raise PydanticCustomError(
+                "invalid_name", "{reason}", {"reason": str(exc)}
+            ) from exc
+
+    return check
+
+
+RobotName = Annotated[str, AfterValidator(_name_check("robot"))]
+ComponentName = Annotated[str, AfterValidator(_name_check("component"))]
+MetricName = Annotated[str, Field(pattern=f"^{NAME_PATTERN}$")]
+Text = Annotated[str, Field(min_length=1)]
+
+# The numeric constraints are pydantic's own (checked in Rust, cheap on the
+# hot path); _describe_one() turns their errors into messages saying NaN/inf.
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+NonNegativeFloat = Annotated[float, Field(allow_inf_nan=False, ge=0)]
+Probability = Annotated[float, Field(allow_inf_nan=False, ge=0, le=1)]
+Seq = Annotated[int, Field(ge=0, le=_MAX_UINT64)]
+
+Level = Literal["OK", "WARN", "ERROR", "STALE"]
+Detection = Literal["ok", "failure"]
+
+
+class _Message(BaseModel):
+    """Common configuration of every wire message."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    v: Literal[1] = SCHEMA_VERSION
+
+
+class Observation(_Message):
+    """One sample of the metrics of one component, published by its agent.
+
+    ``t`` is unix seconds at the source and ``interval`` the seconds since the
+    previous sample.  Every metric is a rate, count, percentage or byte
+    amount, so it is finite and >= 0, and never a bool (an agent reporting a
+    flag sends 0 or 1).  A metric absent from ``metrics`` is
+    *missing evidence* (the agent could not measure it), not zero: the
+    diagnoser must marginalise it out rather than read it as "no activity".
+    """
+
+    robot: RobotName
+    component: ComponentName
+    seq: Seq
+    t: FiniteFloat
+    interval: NonNegativeFloat
+    alive: bool
+    metrics: Annotated[
+        dict[MetricName, NonNegativeFloat], Field(max_length=MAX_METRICS)
+    ]
+
+
+class Estimate(_Message):
+    """The diagnoser's belief about one component after an observation.
+
+    ``posterior`` maps each state (root cause) to its probability and is
+    empty while the plugin has no belief yet (``message`` says why, e.g.
+    "warming up"); ``diagnosis`` is the most probable root cause, "ok" when
+    none.  ``obs_seq`` is the seq of the last observation used, if any.
+    """
+
+    robot: RobotName
+    component: ComponentName
+    t: FiniteFloat
+    plugin: Text
+    posterior: dict[Text, Probability]
+    p_failure: Probability
+    detection: Detection
+    diagnosis: Text
+    level: Level
+    stale: bool
+    obs_seq: Seq | None
+    message: str = ""
+
+    @field_validator("posterior")
+    @classmethod
+    def _sums_to_one(cls, posterior: dict[str, float]) -> dict[str, float]:
+        total = math.fsum(posterior.values())
+        if posterior and abs(total - 1.0) > _POSTERIOR_TOLERANCE:
+            raise PydanticCustomError(
+                "posterior_sum",
+                "probabilities sum to {total}, not 1 (tolerance {tolerance})",
+                {"total": total, "tolerance": _POSTERIOR_TOLERANCE},
+            )
+        return posterior
+
+
+class RobotState(_Message):
+    """The aggregated state of one robot: the level of each of its components.
+
+    ``failed`` and ``stale`` list the components detected as failed and the
+    components whose evidence is stale; both are keys of ``components``.
+    """
+
+    robot: RobotName
+    t: FiniteFloat
+    p_failure: Probability
+    level: Level
+    detection: Detection
+    components: dict[ComponentName, Level]
+    failed: list[ComponentName]
+    stale: list[ComponentName]
+    message: str = ""
+
+    @model_validator(mode="after")
+    def _listed_components_exist(self) -> RobotState:
+        for field in ("failed", "stale"):
+            unknown = [c for c in getattr(self, field) if c not in self.components]
+            if unknown:
+                raise PydanticCustomError(
+                    "unknown_component",
+                    "{field}: {unknown} not in components",
+                    {"field": field, "unknown": ", ".join(map(repr, unknown))},
+                )
+        return self
+
+
+class FleetState(_Message):
+    """The aggregated state of the fleet.
+
+    ``p_failure`` is P(at least one robot failed) and ``expected_failed`` the
+    expected number of failed robots.
+    """
+
+    t: FiniteFloat
+    p_failure: Probability
+    expected_failed: NonNegativeFloat
+    level: Level
+    robots: dict[RobotName, Level]
+    message: str = ""
+
+
+Message = Observation | Estimate | RobotState | FleetState
+Kind = Literal["obs", "estimate", "state", "fleet"]
+
+#: Model carried by each kind of key (the ``kind`` of :class:`common.keys.ParsedKey`).
+_MODELS: dict[str, type[_Message]] = {
+    "obs": Observation,
+    "estimate": Estimate,
+    "state": RobotState,
+    "fleet": FleetState,
+}
+
+_M = TypeVar("_M", bound=_Message)
+
+# Bad values are shown in messages, abridged: reprlib bounds the length and
+# the depth, so a hostile value cannot make the message huge or blow the stack.
+_REPR = reprlib.Repr()
+_REPR.maxstring = _REPR.maxother = 60
+_show = _REPR.repr
+
+_MAX_PROBLEMS = 5
+
+
+def encode(model: Message) -> bytes:
+    """Serialise a message for the wire.
+
+    Raises ValueError if the result would exceed :data:`MAX_MESSAGE_BYTES`,
+    since every receiver would refuse it: better to fail at the source.
+    """
+    data = msgpack.packb(model.model_dump(mode="python"))
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise ValueError(
+            f"{type(model).__name__} encodes to {len(data)} bytes, "
+            f"more than MAX_MESSAGE_BYTES={MAX_MESSAGE_BYTES}"
+        )
+    return data
+
+
+def _lower_first(text: str) -> str:
+    return text[:1].lower() + text[1:]
+
+
+def _refuse_ext(code: int, data: bytes) -> None:
+    raise DecodeError(
+        f"msgpack extension type {code} is not part of the qbfd schema"
+    )
+
+
+def _unpack(data: Any) -> Any:
+    """Turn wire bytes into plain Python objects, or raise DecodeError."""
+    try:
+        size = memoryview(data).nbytes
+    except TypeError:
+        raise DecodeError(f"expected bytes, got {type(data).__name__}") from None
+    if size > MAX_MESSAGE_BYTES:
+        raise DecodeError(f"message of {size} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        # No container or string can be longer than the message itself; the
+        # limits make the unpacker refuse lying length headers before it
+        # allocates anything.
+        return msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            ext_hook=_refuse_ext,
+            max_str_len=MAX_MESSAGE_BYTES,
+            max_bin_len=MAX_MESSAGE_BYTES,
+            max_array_len=MAX_MESSAGE_BYTES,
+            max_map_len=MAX_MESSAGE_BYTES,
+            max_ext_len=MAX_MESSAGE_BYTES,
+        )
+    except DecodeError:
+        raise
+    except msgpack.ExtraData as exc:
+        raise DecodeError(
+            f"{len(exc.extra)} bytes of trailing data after the message"
+        ) from exc
+    except msgpack.StackError as exc:
+        raise DecodeError("not valid msgpack: nested too deeply") from exc
+    except msgpack.FormatError as exc:
+        raise DecodeError("not valid msgpack: reserved format byte") from exc
+    except UnicodeDecodeError as exc:
+        raise DecodeError(f"string is not valid UTF-8: {exc.reason}") from exc
+    except (ValueError, TypeError, OverflowError, RecursionError, MemoryError) as exc:
+        # msgpack signals truncation, bad map keys and limits with plain
+        # ValueError; the rest guard against backend differences.
+        reason = str(exc) or type(exc).__name__
+        raise DecodeError(f"not valid msgpack: {reason}") from exc
+
+
+def _describe_one(error: Any) -> str:
+    """One readable line for one pydantic error: field path, problem, value."""
+    loc = [str(part) for part in error["loc"]]
+    kind = error["type"]
+    value = error.get("input")
+    if loc and loc[-1] == "[key]":
+        path = ".".join(loc[:-2])
+        return f"{path}: key {_show(value)}: {_lower_first(error['msg'])}"
+    path = ".".join(loc)
+    prefix = f"{path}: " if path else ""
+    if kind == "missing":
+        return f"{prefix}missing field"
+    if kind == "extra_forbidden":
+        return f"{prefix}unknown field (value {_show(value)})"
+    if kind == "finite_number":
+        is_nan = isinstance(value, float) and math.isnan(value)
+        return f"{prefix}value is {'NaN' if is_nan else _show(value)}"
+    if kind == "greater_than_equal" and loc[:1] == ["metrics"]:
+        return (
+            f"{prefix}value {_show(value)} is negative (metrics are rates, "
+            f"counts, percentages or bytes)"
+        )
+    if kind == "too_long":
+        return f"{prefix}too many entries, at most {error['ctx']['max_length']}"
+    if kind in ("invalid_name", "posterior_sum", "unknown_component"):
+        return f"{prefix}{error['msg']}"
+    got = f"{type(value).__name__} {_show(value)}"
+    return f"{prefix}{_lower_first(error['msg'])}, got {got}"
+
+
+def _describe(exc: ValidationError) -> str:
+    problems = [_describe_one(e) for e in exc.errors(include_url=False)]
+    if len(problems) > _MAX_PROBLEMS:
+        more = len(problems) - _MAX_PROBLEMS
+        problems = [*problems[:_MAX_PROBLEMS], f"and {more} more"]
+    return "; ".join(problems)
+
+
+def _decode(data: Any, model: type[_M]) -> _M:
+    obj = _unpack(data)
+    name = model.__name__
+    if not isinstance(obj, dict):
+        raise DecodeError(
+            f"{name}: expected a map, got {type(obj).__name__} {_show(obj)}"
+        )
+    # The version decides how to read everything else, so check it first
+    # and exactly: True == 1 and 1.0 == 1 in Python, not on the wire.
+    if "v" not in obj:
+        raise DecodeError(f"{name}: v: missing schema version")
+    version = obj["v"]
+    if type(version) is not int or version != SCHEMA_VERSION:
+        raise DecodeError(f"{name}: v: unknown schema version {_show(version)}")
+    try:
+        return model.model_validate(obj)
+    except ValidationError as exc:
+        raise DecodeError(f"{name}: {_describe(exc)}") from exc
+
+
+def decode_observation(data: bytes) -> Observation:
+    """Decode an :class:`Observation` from untrusted bytes (DecodeError if invalid)."""
+    return _decode(data, Observation)
+
+
+#: Entry point for the diagnoser's hot loop.  The generic decoder is already
+#: cheap (one msgpack call, validation in pydantic-core), so it is the same
+#: function for now; callers use this name so that it can be specialised later.
+decode_observation_fast = decode_observation
+
+
+def decode_estimate(data: bytes) -> Estimate:
+    """Decode an :class:`Estimate` from untrusted bytes (DecodeError if invalid)."""
+    return _decode(data, Estimate)
+
+
+def decode_robot_state(data: bytes) -> RobotState:
+    """Decode a :class:`RobotState` from untrusted bytes (DecodeError if invalid)."""
+    return _decode(data, RobotState)
+
+
+def decode_fleet_state(data: bytes) -> FleetState:
+    """Decode a :class:`FleetState` from untrusted bytes (DecodeError if invalid)."""
+    return _decode(data, FleetState)
+
+
+def decode(data: bytes, kind: Kind) -> Message:
+    """Decode the message of ``kind`` (the kind of the key it arrived on).
+
+    Hints carry no payload schema yet, so "hint" is not a decodable kind; an
+    unknown ``kind`` is a programming error and raises ValueError.
+    """
+    try:
+        model = _MODELS[kind]
+    except KeyError:
+        raise ValueError(
+            f"unknown message kind {kind!r}; expected one of {sorted(_MODELS)}"
+        ) from None
+    return _decode(data, model)
