@@ -111,6 +111,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ------------------------------------------------------------------- eval
+def cmd_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sim.evaluation import main_eval
+
+    return main_eval(
+        Path(args.out), quick=args.quick, methods=args.plugin, workers=args.workers, fixture=args.fixture
+    )
+
+
 # ---------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -149,7 +160,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="seconds of normal operation to learn a baseline from (default 30)",
     )
+    rep.add_argument(
+        "--plugin",
+        default="qbfd",
+        help="diagnosis method: qbfd (paper), qbfd_soft, fault_signature, mmae, or an installed plug-in",
+    )
     rep.set_defaults(func=cmd_replay)
+
+    ev = sub.add_parser("eval", help="reproduce the paper's evaluation: every method over the disturbance grid")
+    ev.add_argument("--out", default="out/eval", help="folder for results.json and the figures (default out/eval)")
+    ev.add_argument("--quick", action="store_true", help="a coarse sub-grid that runs in well under a minute")
+    ev.add_argument("--plugin", action="append", help="evaluate only these methods (repeatable)")
+    ev.add_argument("--workers", type=int, default=None, help="worker processes (default: 2)")
+    ev.add_argument("--fixture", default=None, help="measured process levels (default: sim/fixtures/process_states.json)")
+    ev.set_defaults(func=cmd_eval)
 
     return parser
 

@@ -1,0 +1,1 @@
+"""Simulated robot software components with real, injectable failures, and their measurement."""
