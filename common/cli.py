@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from typing import Sequence
 
@@ -23,9 +24,12 @@ def _key_value(text: str) -> tuple[str, float]:
     if not sep or not name:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
     try:
-        return name, float(value)
+        number = float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a number") from None
+    if not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a finite number")
+    return name, number
 
 
 def _positive(text: str) -> float:
@@ -102,6 +106,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             source=source,
             slice_seconds=args.slice,
             warmup=args.warmup,
+            plugin=args.plugin,
             notify=lambda m: _err(f"replay: {m}"),
         ):
             sys.stdout.write(json.dumps(result) + "\n")

@@ -136,12 +136,10 @@ class RootCauseSpec(_Strict):
 
     @model_validator(mode="after")
     def _one_of_each(self) -> "RootCauseSpec":
-        given = [n for n in ("occurrence", "mtbf") if getattr(self, n) is not None]
-        if len(given) != 1:
-            raise ValueError(f"give exactly one of occurrence or mtbf (got {given or 'neither'})")
-        given = [n for n in ("recovery", "staying", "mttr") if getattr(self, n) is not None]
-        if len(given) != 1:
-            raise ValueError(f"give exactly one of recovery, staying or mttr (got {given or 'none'})")
+        for names in (("occurrence", "mtbf"), ("recovery", "staying", "mttr")):
+            given = [f"{n} = {getattr(self, n)}" for n in names if getattr(self, n) is not None]
+            if len(given) != 1:
+                raise ValueError(f"give exactly one of {', '.join(names)} (got {', '.join(given) or 'none'})")
         return self
 
 
@@ -205,6 +203,11 @@ def _format_validation(exc: ValidationError) -> list[str]:
         loc = ".".join(str(p) for p in err["loc"]) or "top level"
         msg = err["msg"].removeprefix("Value error, ")
         value = err.get("input")
+        if isinstance(value, dict):
+            # a check over a whole table: its message names the fields, and the
+            # table itself would only bury them
+            lines.append(f"{loc}: {msg}")
+            continue
         shown = repr(value)
         if len(shown) > 80:
             shown = shown[:77] + "..."
@@ -219,7 +222,7 @@ def _semantic_problems(spec: ModelSpec) -> list[str]:
     if spec.model.ok_state in spec.root_causes:
         problems.append(f"root_causes.{spec.model.ok_state}: the failure-free state cannot also be a root cause")
 
-    def check_effect(where: str, oname: str, effect: Effect, allow_learned: bool) -> None:
+    def check_effect(where: str, oname: str, effect: Effect, in_normal: bool) -> None:
         if oname not in obs:
             problems.append(f"{where}.{oname}: unknown observation {oname!r} (known: {sorted(obs)})")
             return
@@ -229,17 +232,20 @@ def _semantic_problems(spec: ModelSpec) -> list[str]:
             problems.append(f"{where}.{oname}: empty list of levels")
         for item in items:
             if item in KEYWORDS:
-                if len(items) > 1:
-                    problems.append(f"{where}.{oname}: keyword {item!r} cannot be combined with levels")
-                elif item == LEARNED and not allow_learned:
+                if len(items) > 1 or not isinstance(effect, str):
+                    problems.append(f"{where}.{oname}: keyword {item!r} must stand alone, not in a list: {effect!r}")
+                elif item == LEARNED and not in_normal:
                     problems.append(f"{where}.{oname}: 'learned' is only allowed in [normal]")
-                elif item in (UNCHANGED,) and allow_learned:
-                    problems.append(f"{where}.{oname}: 'unchanged' means 'as in [normal]' and cannot be used there")
+                elif in_normal and item != LEARNED:
+                    problems.append(
+                        f"{where}.{oname}: {item!r} describes a change from normal operation and cannot be "
+                        "used in [normal] (give levels or 'learned')"
+                    )
             elif item not in levels:
                 problems.append(f"{where}.{oname}: unknown level {item!r} (levels: {levels})")
 
     for oname, effect in spec.normal.items():
-        check_effect("normal", oname, effect, allow_learned=True)
+        check_effect("normal", oname, effect, in_normal=True)
     for oname, o in obs.items():
         if oname not in spec.normal and "normal" not in o.levels:
             problems.append(
@@ -247,14 +253,29 @@ def _semantic_problems(spec: ModelSpec) -> list[str]:
             )
     for rname, rc in spec.root_causes.items():
         for oname, effect in rc.effects.items():
-            check_effect(f"root_causes.{rname}.effects", oname, effect, allow_learned=False)
+            check_effect(f"root_causes.{rname}.effects", oname, effect, in_normal=False)
+            # 'increased'/'decreased' need a level beyond the normal ones; knowable now
+            # unless the normal levels are learned during warm-up
+            normal = spec.normal.get(oname, "normal")
+            if effect in (INCREASED, DECREASED) and oname in obs and normal != LEARNED:
+                lv = obs[oname].levels
+                normal_levels = [normal] if isinstance(normal, str) else normal
+                idx = [lv.index(x) for x in normal_levels if x in lv]
+                if idx and ((effect == INCREASED and max(idx) == len(lv) - 1) or (effect == DECREASED and min(idx) == 0)):
+                    problems.append(
+                        f"root_causes.{rname}.effects.{oname}: {effect!r} but no level lies "
+                        f"{'above' if effect == INCREASED else 'below'} the normal levels {normal_levels} of {lv}"
+                    )
         for oname, row in rc.cpt.items():
             where = f"root_causes.{rname}.cpt.{oname}"
             if oname not in obs:
                 problems.append(f"{where}: unknown observation {oname!r}")
                 continue
             if len(row) != len(obs[oname].levels):
-                problems.append(f"{where}: expected {len(obs[oname].levels)} probabilities, got {len(row)}")
+                problems.append(
+                    f"{where}: expected {len(obs[oname].levels)} probabilities (levels {obs[oname].levels}), "
+                    f"got {len(row)}: {row}"
+                )
             elif abs(sum(row) - 1.0) > ROW_SUM_TOLERANCE:
                 problems.append(f"{where}: sums to {sum(row):.9g}, not 1")
     params = spec.transition_parameters()
@@ -322,8 +343,12 @@ class Baseline:
     samples: dict[str, list[float]] = field(default_factory=dict)
 
     def add(self, evidence: Mapping[str, float]) -> None:
+        """Record one sample of each observation; a non-finite value is refused."""
         for name, value in evidence.items():
-            self.samples.setdefault(name, []).append(float(value))
+            value = float(value)
+            if not math.isfinite(value):
+                raise ValueError(f"baseline: {name}: non-finite value {value!r}")
+            self.samples.setdefault(name, []).append(value)
 
     def value(self, name: str) -> float | None:
         values = self.samples.get(name)
@@ -366,6 +391,8 @@ def _edges(name: str, o: ObservationSpec, baseline: Baseline | None) -> tuple[np
     b = baseline.value(name) if baseline is not None else None
     if b is None:
         return None, "relative bins but no baseline value seen during warm-up"
+    if not math.isfinite(b):
+        return None, f"baseline value {b!r} is not finite"
     b = max(b, o.baseline_min)
     edges = np.asarray(o.edges, dtype=float) * b
     if o.min_edges is not None:
@@ -383,8 +410,11 @@ def _learned_row(name: str, o: ObservationSpec, edges: np.ndarray, baseline: Bas
         return None
     k = len(o.levels)
     counts = np.bincount(np.searchsorted(edges, np.asarray(values), side="right"), minlength=k).astype(float)
-    hist = (counts + 0.5) / (counts.sum() + 0.5 * k)  # Jeffreys smoothing: no empty level
-    return (1.0 - o.noise) * hist + o.noise / k
+    # The noise share is the only smoothing, exactly as in a qualitative row:
+    # an idle component whose warm-up was all 'zero' then gets (1 - ε) + ε/K
+    # on 'zero', more than a deadlock's (1 - ε), so idling never drifts into
+    # deadlock; extra (e.g. add-one) smoothing would tip that balance.
+    return (1.0 - o.noise) * counts / counts.sum() + o.noise / k
 
 
 def compile_model(spec: ModelSpec, baseline: Baseline | None = None, source: str = "<model>") -> CompileResult:
@@ -433,7 +463,7 @@ def compile_model(spec: ModelSpec, baseline: Baseline | None = None, source: str
         idx = [o.levels.index(lv) for lv in normal_levels]
         lo, hi = min(idx), max(idx)
         rows = [ok_row]
-        for rc in spec.root_causes.values():
+        for rname, rc in spec.root_causes.items():
             if oname in rc.cpt:
                 rows.append(np.asarray(rc.cpt[oname], dtype=float))
                 continue
@@ -447,7 +477,10 @@ def compile_model(spec: ModelSpec, baseline: Baseline | None = None, source: str
                 if not chosen:
                     raise ModelError(
                         source,
-                        [f"root_causes: effect {effect!r} on {oname} has no level beyond the normal ones {normal_levels}"],
+                        [
+                            f"root_causes.{rname}.effects.{oname}: {effect!r} but the learned normal level "
+                            f"{normal_levels} has no level beyond it in {o.levels}"
+                        ],
                     )
                 rows.append(_row_for_levels(o.levels, chosen, o.noise))
             else:

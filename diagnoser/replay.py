@@ -17,14 +17,13 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Iterator
-
-import numpy as np
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 from common.compiled import CompiledModel
 from common.errors import TraceError
 from common.model import Baseline, LoadedModel
-from diagnoser.dbn import QbfdFilter, decide
+from diagnoser.dbn import decide
+from diagnoser.plugins import DiagnosisPlugin, create, plugin_class
 
 
 @dataclass(frozen=True)
@@ -106,18 +105,16 @@ def _slices(trace: Iterator[TraceLine], slice_seconds: float) -> Iterator[tuple[
         yield start + k * slice_seconds, current
 
 
-def _output(t: float, model: CompiledModel, belief: np.ndarray, warmup: bool) -> dict[str, Any]:
-    d = decide(model, belief)
-    out: dict[str, Any] = {
+def _warmup_output(t: float, model: CompiledModel) -> dict[str, Any]:
+    d = decide(model, model.prior)
+    return {
         "t": t,
         "posterior": d.posterior,
         "p_failure": d.p_failure,
         "detection": d.detection,
         "diagnosis": d.diagnosis,
+        "warmup": True,
     }
-    if warmup:
-        out["warmup"] = True
-    return out
 
 
 def replay(
@@ -127,9 +124,16 @@ def replay(
     source: str = "<trace>",
     slice_seconds: float | None = None,
     warmup: float = 30.0,
+    plugin: str = "qbfd",
+    settings: Mapping[str, Any] | None = None,
     notify: Callable[[str], None] = lambda msg: None,
 ) -> Iterator[dict[str, Any]]:
-    """Yield one result per line (or per slice), as ``qbfd replay`` prints them."""
+    """Yield one result per line (or per slice), as ``qbfd replay`` prints them.
+
+    Each line (slice) is one step of the plug-in over one model time slice
+    (``slice_seconds`` when grouping), whatever the spacing of ``t``.
+    """
+    plugin_class(plugin)  # an unknown plug-in fails before any line is read
     if loaded.compiled is not None:
         known = loaded.compiled.observation_names
     else:
@@ -142,9 +146,9 @@ def replay(
         steps = _slices(trace, slice_seconds)
 
     needs_baseline = bool(loaded.needs_baseline)
-    filt: QbfdFilter | None = None
+    method: DiagnosisPlugin | None = None
     if not needs_baseline:
-        filt = QbfdFilter(loaded.compile().model)
+        method = create(plugin, loaded.compile().model, settings)
     else:
         notify(
             f"model {loaded.source} has bins relative to a baseline ({', '.join(loaded.needs_baseline)}): "
@@ -156,23 +160,28 @@ def replay(
     for t, evidence in steps:
         if t0 is None:
             t0 = t
-        if filt is None:
+        if method is None:
             if t < t0 + warmup:
                 baseline.add(evidence)
                 if prior_model is None:
                     # any compile gives the states and prior; bins are not used
                     prior_model = loaded.compile(None).model
-                yield _output(t, prior_model, prior_model.prior, warmup=True)
+                yield _warmup_output(t, prior_model)
                 continue
             result = loaded.compile(baseline)
             summary = ", ".join(f"{n}={v:.4g} (n={baseline.count(n)})" for n, v in baseline.summary().items())
             notify(f"baseline learned at t={t:g}: {summary or 'nothing seen'}")
             for name, why in result.dropped.items():
                 notify(f"observation {name!r} left out of the model: {why}")
-            filt = QbfdFilter(result.model)
-        filt.predict()
-        if evidence:
-            filt.update(evidence)
-        yield _output(t, filt.model, filt.belief, warmup=False)
-    if filt is None and t0 is not None:
+            method = create(plugin, result.model, settings)
+        dt = slice_seconds if slice_seconds is not None else method.model.slice_seconds
+        est = method.step(evidence or None, dt)
+        yield {
+            "t": t,
+            "posterior": est.posterior,
+            "p_failure": est.p_failure,
+            "detection": est.detection,
+            "diagnosis": est.diagnosis,
+        }
+    if method is None and t0 is not None:
         notify(f"the trace ended within the {warmup:g} s warm-up: no baseline, nothing diagnosed")
