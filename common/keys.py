@@ -25,6 +25,7 @@ from typing import Literal
 from common.errors import InvalidNameError
 
 __all__ = [
+    "ALL_AGENTS",
     "ALL_ESTIMATES",
     "ALL_HINTS",
     "ALL_OBS",
@@ -34,6 +35,7 @@ __all__ = [
     "PREFIX",
     "KeyKind",
     "ParsedKey",
+    "agent_key",
     "estimate_key",
     "fleet_key",
     "hint_key",
@@ -56,8 +58,10 @@ ALL_OBS = f"{PREFIX}/*/*/obs"
 ALL_ESTIMATES = f"{PREFIX}/*/*/estimate"
 ALL_HINTS = f"{PREFIX}/*/*/hint"
 ALL_STATES = f"{PREFIX}/*/state"
+#: Liveliness tokens of the agents, one per robot (a separate zenoh namespace).
+ALL_AGENTS = f"{PREFIX}/*/agent"
 
-KeyKind = Literal["obs", "estimate", "hint", "state", "fleet"]
+KeyKind = Literal["obs", "estimate", "hint", "state", "fleet", "agent"]
 _COMPONENT_KINDS = ("obs", "estimate", "hint")
 
 # Bad names are shown in messages, abridged so that a hostile megabyte name
@@ -133,6 +137,11 @@ def state_key(robot: str) -> str:
     return f"{PREFIX}/{validate_name(robot, 'robot')}/state"
 
 
+def agent_key(robot: str) -> str:
+    """Liveliness token an agent declares while it runs: ``qbfd/<robot>/agent``."""
+    return f"{PREFIX}/{validate_name(robot, 'robot')}/agent"
+
+
 def fleet_key() -> str:
     """Key the aggregated state of the fleet is published on."""
     return FLEET_KEY
@@ -162,6 +171,8 @@ def parse_key(key: object) -> ParsedKey:
                     return ParsedKey("fleet")
                 case [robot, "state"]:
                     return ParsedKey("state", validate_name(robot, "robot"))
+                case [robot, "agent"]:
+                    return ParsedKey("agent", validate_name(robot, "robot"))
                 case [robot, component, kind] if kind in _COMPONENT_KINDS:
                     return ParsedKey(
                         kind,
@@ -172,6 +183,6 @@ def parse_key(key: object) -> ParsedKey:
         raise InvalidNameError(f"invalid qbfd key {_show(key)}: {exc}") from exc
     raise InvalidNameError(
         f"invalid qbfd key {_show(key)}: expected {FLEET_KEY}, "
-        f"{PREFIX}/<robot>/state or {PREFIX}/<robot>/<component>/"
+        f"{PREFIX}/<robot>/state, {PREFIX}/<robot>/agent or {PREFIX}/<robot>/<component>/"
         f"{{{','.join(_COMPONENT_KINDS)}}}"
     )

@@ -45,6 +45,7 @@ __all__ = [
     "Detection",
     "Estimate",
     "FleetState",
+    "Hint",
     "Kind",
     "Level",
     "Message",
@@ -53,6 +54,7 @@ __all__ = [
     "decode",
     "decode_estimate",
     "decode_fleet_state",
+    "decode_hint",
     "decode_observation",
     "decode_observation_fast",
     "decode_robot_state",
@@ -191,6 +193,23 @@ class RobotState(_Message):
         return self
 
 
+class Hint(_Message):
+    """The diagnoser asks an agent for more evidence about one component.
+
+    Published while a component is uncertain or failing: the agent samples it
+    at most every ``interval`` seconds until ``ttl`` seconds after ``t`` (its
+    own clock decides; a hint that is not renewed simply expires, so a dead
+    diagnoser cannot pin an agent at its fastest rate).
+    """
+
+    robot: RobotName
+    component: ComponentName
+    t: FiniteFloat
+    interval: Annotated[float, Field(allow_inf_nan=False, gt=0)]
+    ttl: Annotated[float, Field(allow_inf_nan=False, gt=0)]
+    reason: str = ""
+
+
 class FleetState(_Message):
     """The aggregated state of the fleet.
 
@@ -206,8 +225,8 @@ class FleetState(_Message):
     message: str = ""
 
 
-Message = Observation | Estimate | RobotState | FleetState
-Kind = Literal["obs", "estimate", "state", "fleet"]
+Message = Observation | Estimate | RobotState | FleetState | Hint
+Kind = Literal["obs", "estimate", "state", "fleet", "hint"]
 
 #: Model carried by each kind of key (the ``kind`` of :class:`common.keys.ParsedKey`).
 _MODELS: dict[str, type[_Message]] = {
@@ -215,6 +234,7 @@ _MODELS: dict[str, type[_Message]] = {
     "estimate": Estimate,
     "state": RobotState,
     "fleet": FleetState,
+    "hint": Hint,
 }
 
 _M = TypeVar("_M", bound=_Message)
@@ -379,11 +399,15 @@ def decode_fleet_state(data: bytes) -> FleetState:
     return _decode(data, FleetState)
 
 
+def decode_hint(data: bytes) -> Hint:
+    """Decode a :class:`Hint` from untrusted bytes (DecodeError if invalid)."""
+    return _decode(data, Hint)
+
+
 def decode(data: bytes, kind: Kind) -> Message:
     """Decode the message of ``kind`` (the kind of the key it arrived on).
 
-    Hints carry no payload schema yet, so "hint" is not a decodable kind; an
-    unknown ``kind`` is a programming error and raises ValueError.
+    An unknown ``kind`` is a programming error and raises ValueError.
     """
     try:
         model = _MODELS[kind]

@@ -594,9 +594,21 @@ def test_non_bytes_payload_is_refused(data):
 
 def test_unknown_kind_is_a_programming_error():
     """Asking for a kind without a schema raises ValueError, not DecodeError."""
-    with pytest.raises(ValueError, match="unknown message kind 'hint'") as info:
-        decode(b"\x80", "hint")
+    with pytest.raises(ValueError, match="unknown message kind 'agent'") as info:
+        decode(b"\x80", "agent")
     assert not isinstance(info.value, DecodeError)
+
+
+def test_hint_round_trips_and_refuses_a_zero_interval():
+    """A hint survives encode/decode; an interval or ttl of zero is refused with the field named."""
+    from common.schema import Hint, decode_hint
+
+    hint = Hint(robot="r1", component="planner", t=10.0, interval=0.5, ttl=6.0, reason="uncertain")
+    assert decode_hint(encode(hint)) == hint
+    bad = hint.model_dump()
+    bad["interval"] = 0.0
+    with pytest.raises(DecodeError, match="interval"):
+        decode_hint(msgpack.packb(bad))
 
 
 def test_models_are_frozen_and_strict_in_python_too():
