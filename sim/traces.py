@@ -123,15 +123,20 @@ def load_levels(path: Path = FIXTURE, configuration: str | None = None) -> dict[
     configs = data["configurations"]
     name = configuration or next(iter(configs))
     states = configs[name]["states"]
+    units = data.get("metadata", {}).get("units", {})
+    # the agent publishes memory in bytes; the fixture may record MiB
+    scale = {"memory": 1048576.0} if str(units.get("memory", "")).startswith("MiB") else {}
     levels: dict[str, dict[str, Level]] = {}
     for state, per_obs in states.items():
+        state = OK if state == "normal" else state
         levels[state] = {}
         for obs, stats in per_obs.items():
             if obs not in OBSERVATIONS or not stats or stats.get("n", 0) == 0 or stats.get("mean") is None:
                 continue
             if state == "crash" and obs in PROCESS_ONLY:
                 continue
-            levels[state][obs] = Level(float(stats["mean"]), float(stats.get("std") or 0.0))
+            k = scale.get(obs, 1.0)
+            levels[state][obs] = Level(float(stats["mean"]) * k, float(stats.get("std") or 0.0) * k)
     return levels
 
 
