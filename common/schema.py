@@ -149,6 +149,8 @@ class Estimate(_Message):
     stale: bool
     obs_seq: Seq | None
     message: str = ""
+    #: When the last evidence about the component arrived (diagnoser clock, unix s).
+    evidence_t: FiniteFloat | None = None
 
     @field_validator("posterior")
     @classmethod

@@ -1,0 +1,171 @@
+"""Diagnoser configuration: which model and plug-in watch which component, and the structure of robots.
+
+A TOML file, validated at load (unknown keys are errors that name the file
+and the field); every setting has a default, so no file is needed on one
+machine::
+
+    [diagnoser]
+    slice = 1.0           # seconds per time slice: predict-only steps at least this often
+    warmup = 30.0         # seconds of normal operation a baseline is learned from
+    stale_after = 15.0    # no fresh evidence for this long: STALE (default 3 x the agents' max interval)
+
+    [[components]]        # first match wins; glob over "robot/component" or "component"
+    match = "*/planner*"
+    model = "models/planner.toml"   # a model file, a compiled .json, or a built-in name
+    plugin = "qbfd"
+    settings = {}
+
+    [robots.r1]           # structure of one robot (default: any over every component seen)
+    structure = { gate = "any", children = ["sensor", { gate = "all", children = ["planner_a", "planner_b"] }] }
+
+    [fleet]               # default: any over every robot seen
+    structure = { gate = "k_of_n", k = 2, children = ["r1", "r2", "r3"] }
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from common.errors import ConfigError, ModelError
+from common.model import LoadedModel, load_any
+from diagnoser.plugins import plugin_class
+from diagnoser.recombination import Gate
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ServiceSettings(_Strict):
+    slice: float = Field(default=1.0, gt=0, le=60)
+    warmup: float = Field(default=30.0, ge=0)
+    #: At least this many samples of normal operation before the baseline is used.
+    warmup_min_samples: int = Field(default=5, ge=1)
+    stale_after: float = Field(default=15.0, gt=0)
+    #: P(failure) from which an estimate is WARN (below the MAP alarm at 0.5).
+    warn_p_failure: float = Field(default=0.2, gt=0, lt=0.5)
+    #: While P(failure) is above this, the agent is asked for faster sampling.
+    hint_p_failure: float = Field(default=0.05, gt=0, lt=1)
+    hint_interval: float = Field(default=1.0, gt=0)
+    hint_ttl: float = Field(default=5.0, gt=0)
+    #: Bounded hand-over from zenoh's threads to the event loop; beyond it samples are dropped and counted.
+    queue_size: int = Field(default=200_000, ge=100)
+    #: Estimates kept per component for ``?history=N`` queries.
+    history: int = Field(default=300, ge=1)
+
+
+class ComponentRule(_Strict):
+    match: str = Field(min_length=1)
+    model: str = "generic"
+    plugin: str = "qbfd"
+    settings: dict[str, Any] = Field(default_factory=dict)
+
+
+class RobotConfig(_Strict):
+    structure: Gate
+
+
+class FleetConfig(_Strict):
+    structure: Gate | None = None
+
+
+class DiagnoserConfig(_Strict):
+    diagnoser: ServiceSettings = Field(default_factory=ServiceSettings)
+    components: list[ComponentRule] = Field(default_factory=list)
+    robots: dict[str, RobotConfig] = Field(default_factory=dict)
+    fleet: FleetConfig = Field(default_factory=FleetConfig)
+
+
+@dataclass(frozen=True)
+class ResolvedRule:
+    """A rule with its model loaded and its plug-in found: ready to instantiate."""
+
+    match: str
+    model: LoadedModel
+    plugin: str
+    settings: dict[str, Any]
+
+    def matches(self, robot: str, component: str) -> bool:
+        return fnmatch.fnmatchcase(f"{robot}/{component}", self.match) or fnmatch.fnmatchcase(component, self.match)
+
+
+@dataclass(frozen=True)
+class LoadedConfig:
+    """The validated configuration with every model file loaded (bad models stop start-up)."""
+
+    config: DiagnoserConfig
+    rules: tuple[ResolvedRule, ...]
+    default: ResolvedRule
+    source: str = "<defaults>"
+
+    @property
+    def settings(self) -> ServiceSettings:
+        return self.config.diagnoser
+
+    def rule_for(self, robot: str, component: str) -> ResolvedRule:
+        for rule in self.rules:
+            if rule.matches(robot, component):
+                return rule
+        return self.default
+
+
+def _resolve(rule: ComponentRule, where: str, base: Path) -> ResolvedRule:
+    model_ref = rule.model
+    candidate = (base / model_ref) if not Path(model_ref).is_absolute() else Path(model_ref)
+    if candidate.exists():
+        model_ref = str(candidate)
+    try:
+        model = load_any(model_ref)
+    except ModelError as exc:
+        raise ConfigError(f"{where}.model: {exc}") from None
+    cls = plugin_class(rule.plugin)
+    try:
+        cls.Settings.model_validate(rule.settings)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"{where}.settings: invalid for plug-in {rule.plugin!r}: {problems}") from None
+    return ResolvedRule(rule.match, model, rule.plugin, dict(rule.settings))
+
+
+def load_config(
+    path: str | Path | None = None,
+    *,
+    overrides: dict[str, Any] | None = None,
+    default_model: str = "generic",
+    default_plugin: str = "qbfd",
+) -> LoadedConfig:
+    """Read, validate and resolve a configuration; flags in ``overrides`` win over the file."""
+    data: dict[str, Any] = {}
+    source = "<defaults>"
+    base = Path.cwd()
+    if path is not None:
+        p = Path(path)
+        source = str(p)
+        base = p.parent
+        try:
+            data = tomllib.loads(p.read_text())
+        except OSError as exc:
+            raise ConfigError(f"{p}: cannot read: {exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    if overrides:
+        section = dict(data.get("diagnoser", {}))
+        section.update({k: v for k, v in overrides.items() if v is not None})
+        data["diagnoser"] = section
+    try:
+        config = DiagnoserConfig.model_validate(data)
+    except ValidationError as exc:
+        problems = "\n".join(
+            f"  - {'.'.join(map(str, e['loc'])) or 'top level'}: {e['msg']} (value: {e.get('input')!r})"[:300]
+            for e in exc.errors()
+        )
+        raise ConfigError(f"{source}: invalid diagnoser configuration\n{problems}") from None
+    rules = tuple(_resolve(r, f"{source}: components[{i}]", base) for i, r in enumerate(config.components))
+    default = _resolve(ComponentRule(match="*", model=default_model, plugin=default_plugin), "default", base)
+    return LoadedConfig(config, rules, default, source)

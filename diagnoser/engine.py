@@ -1,0 +1,329 @@
+"""The diagnoser's core: one plug-in per component, timing, staleness, recombination.
+
+Pure: it takes decoded observations and the current time and returns
+estimates, robot and fleet states and hints; it never touches zenoh, so it
+is tested with plain data and a fake clock. :mod:`diagnoser.service` wraps it
+with the network.
+
+Per component the life is: *warm-up* (the baseline of normal operation is
+learned from alive samples for ``warmup`` seconds and at least
+``warmup_min_samples`` samples; estimates are WARN "warming up"), then
+*running* (the plug-in is stepped on every observation, with the time
+elapsed since its previous step, and at least once per slice without
+evidence). No fresh evidence for ``stale_after`` seconds, or the robot's
+agent gone, makes it STALE; a plug-in that raises makes it ERROR. Nothing
+reads as OK that is not known to be OK.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Iterable
+
+from common.model import Baseline
+from common.schema import Estimate, FleetState, Hint, Observation, RobotState
+from diagnoser.config import LoadedConfig, ResolvedRule
+from diagnoser.plugins import DiagnosisPlugin, PluginEstimate, create
+from diagnoser.recombination import ChildState, Gate, any_of, evaluate, expected_failed, worst
+
+log = logging.getLogger("qbfd.diagnoser")
+
+
+@dataclass
+class ComponentCounters:
+    observations: int = 0
+    seq_gaps: int = 0  # observations lost between agent and diagnoser (seq jumps)
+    out_of_order: int = 0
+    plugin_errors: int = 0
+    predict_steps: int = 0
+
+
+@dataclass
+class Component:
+    """Everything the engine keeps about one (robot, component)."""
+
+    robot: str
+    name: str
+    rule: ResolvedRule
+    first_seen: float
+    baseline: Baseline = field(default_factory=Baseline)
+    warmup_started: float | None = None
+    plugin: DiagnosisPlugin | None = None
+    last_step: float = 0.0
+    last_evidence: float = 0.0
+    last_seq: int | None = None
+    last_source_t: float = 0.0
+    estimate: Estimate | None = None
+    last_plugin_estimate: PluginEstimate | None = None
+    error: str = ""
+    history: deque = field(default_factory=lambda: deque(maxlen=300))
+    counters: ComponentCounters = field(default_factory=ComponentCounters)
+    last_hint: float = -1e18
+    dropped_observations: tuple[str, ...] = ()
+
+
+class DiagnosisEngine:
+    """All components of all robots, stepped as evidence arrives."""
+
+    def __init__(self, config: LoadedConfig):
+        self.config = config
+        self.settings = config.settings
+        self.components: dict[tuple[str, str], Component] = {}
+        self.agents_gone: set[str] = set()
+        self.decode_errors = 0
+
+    # ----------------------------------------------------------- evidence
+    def observe(self, obs: Observation, now: float) -> Estimate:
+        """Take one observation into account; returns the component's new estimate."""
+        comp = self._component(obs.robot, obs.component, now)
+        c = comp.counters
+        c.observations += 1
+        if comp.last_seq is not None:
+            if obs.seq <= comp.last_seq:
+                if obs.seq < comp.last_seq - 1000 or obs.seq == 0:
+                    # the agent restarted: its sequence began again
+                    comp.last_seq = None
+                else:
+                    c.out_of_order += 1
+                    return comp.estimate or self._warmup_estimate(comp, now, obs)
+            elif obs.seq > comp.last_seq + 1:
+                c.seq_gaps += obs.seq - comp.last_seq - 1
+        comp.last_seq = obs.seq
+        comp.last_source_t = obs.t
+        comp.last_evidence = now
+        evidence = dict(obs.metrics)
+        evidence["alive"] = 1.0 if obs.alive else 0.0
+        if comp.plugin is None:
+            if obs.alive:
+                if comp.warmup_started is None:
+                    comp.warmup_started = now
+                comp.baseline.add({k: v for k, v in evidence.items() if k != "alive"})
+            if self._warmup_done(comp, now):
+                self._start(comp, now)
+            else:
+                return self._publish(comp, self._warmup_estimate(comp, now, obs))
+        assert comp.plugin is not None
+        names = comp.plugin.model.observation_names
+        return self._step(comp, {k: v for k, v in evidence.items() if k in names}, now, obs.seq)
+
+    def tick(self, now: float) -> list[Estimate]:
+        """Predict-only steps for components without evidence for a slice; staleness.
+
+        Called at least once per slice by the service, so an estimate never
+        waits for evidence to move on.
+        """
+        out = []
+        slice_s = self.settings.slice
+        for comp in self.components.values():
+            stale = self._is_stale(comp, now)
+            if comp.plugin is not None and now - comp.last_step >= slice_s:
+                out.append(self._step(comp, None, now, comp.last_seq))
+            elif comp.estimate is not None and stale != comp.estimate.stale:
+                out.append(self._publish(comp, self._restamp(comp, now)))
+            elif comp.plugin is None and comp.estimate is not None and now - comp.estimate.t >= slice_s:
+                out.append(self._publish(comp, self._restamp(comp, now)))
+        return out
+
+    def agent_alive(self, robot: str, alive: bool, now: float) -> list[Estimate]:
+        """The robot's agent liveliness token appeared or vanished."""
+        if alive:
+            self.agents_gone.discard(robot)
+        else:
+            self.agents_gone.add(robot)
+        return [self._publish(c, self._restamp(c, now)) for c in self.components.values() if c.robot == robot and c.estimate]
+
+    # ------------------------------------------------------------ helpers
+    def _component(self, robot: str, name: str, now: float) -> Component:
+        key = (robot, name)
+        comp = self.components.get(key)
+        if comp is None:
+            rule = self.config.rule_for(robot, name)
+            comp = Component(robot, name, rule, first_seen=now)
+            comp.history = deque(maxlen=self.settings.history)
+            self.components[key] = comp
+            log.info("new component %s/%s: model %s, plug-in %s", robot, name, rule.model.source, rule.plugin)
+            if not rule.model.needs_baseline:
+                self._start(comp, now)
+        return comp
+
+    def _warmup_done(self, comp: Component, now: float) -> bool:
+        if comp.warmup_started is None:
+            return False
+        samples = max((comp.baseline.count(n) for n in comp.baseline.samples), default=0)
+        return now - comp.warmup_started >= self.settings.warmup and samples >= self.settings.warmup_min_samples
+
+    def _start(self, comp: Component, now: float) -> None:
+        result = comp.rule.model.compile(comp.baseline if comp.rule.model.needs_baseline else None)
+        comp.dropped_observations = tuple(result.dropped)
+        for name, why in result.dropped.items():
+            log.warning("%s/%s: observation %r left out of the model: %s", comp.robot, comp.name, name, why)
+        comp.plugin = create(comp.rule.plugin, result.model, comp.rule.settings)
+        comp.last_step = now
+
+    def _step(self, comp: Component, evidence: dict[str, float] | None, now: float, seq: int | None) -> Estimate:
+        assert comp.plugin is not None
+        dt = max(0.0, now - comp.last_step)
+        comp.last_step = now
+        if evidence is None:
+            comp.counters.predict_steps += 1
+        try:
+            est = comp.plugin.step(evidence or None, dt)
+            comp.last_plugin_estimate = est
+            comp.error = ""
+        except Exception as exc:  # a failing plug-in is isolated: ERROR for this component only
+            comp.counters.plugin_errors += 1
+            comp.error = f"plug-in {comp.rule.plugin} raised {type(exc).__name__}: {exc}"
+            if comp.counters.plugin_errors <= 3 or comp.counters.plugin_errors % 1000 == 0:
+                log.exception("%s/%s: %s", comp.robot, comp.name, comp.error)
+        return self._publish(comp, self._estimate(comp, now, seq))
+
+    def _is_stale(self, comp: Component, now: float) -> bool:
+        return comp.robot in self.agents_gone or now - comp.last_evidence > self.settings.stale_after
+
+    def _estimate(self, comp: Component, now: float, seq: int | None) -> Estimate:
+        est = comp.last_plugin_estimate
+        stale = self._is_stale(comp, now)
+        assert comp.plugin is not None
+        if est is None:
+            states = comp.plugin.states
+            posterior = {s: float(p) for s, p in zip(states, comp.plugin.model.prior)}
+            p_failure, detection, diagnosis = 1.0 - posterior[states[0]], "ok", states[0]
+        else:
+            posterior, p_failure, detection, diagnosis = est.posterior, est.p_failure, est.detection, est.diagnosis
+        message = ""
+        if comp.error:
+            level, message = "ERROR", comp.error
+        elif stale:
+            level = "STALE"
+            message = "agent gone" if comp.robot in self.agents_gone else f"no evidence for {now - comp.last_evidence:.0f} s"
+        elif detection == "failure":
+            level, message = "ERROR", f"{diagnosis} (p_failure {p_failure:.2f})"
+        elif p_failure >= self.settings.warn_p_failure:
+            level, message = "WARN", f"uncertain (p_failure {p_failure:.2f})"
+        else:
+            level = "OK"
+        return Estimate(
+            robot=comp.robot,
+            component=comp.name,
+            t=now,
+            plugin=comp.rule.plugin,
+            posterior=posterior,
+            p_failure=min(1.0, max(0.0, p_failure)),
+            detection=detection,
+            diagnosis=diagnosis,
+            level=level,
+            stale=stale,
+            obs_seq=seq,
+            message=message,
+            evidence_t=comp.last_evidence or None,
+        )
+
+    def _warmup_estimate(self, comp: Component, now: float, obs: Observation | None) -> Estimate:
+        left = self.settings.warmup - (now - comp.warmup_started) if comp.warmup_started is not None else self.settings.warmup
+        stale = self._is_stale(comp, now)
+        if obs is not None and not obs.alive:
+            message = "warming up: the process is not running"
+        else:
+            n = max((comp.baseline.count(k) for k in comp.baseline.samples), default=0)
+            message = f"warming up: {n} samples, {max(0.0, left):.0f} s left"
+        return Estimate(
+            robot=comp.robot,
+            component=comp.name,
+            t=now,
+            plugin=comp.rule.plugin,
+            posterior={},
+            p_failure=0.0,
+            detection="ok",
+            diagnosis="ok",
+            level="STALE" if stale else "WARN",
+            stale=stale,
+            obs_seq=comp.last_seq,
+            message=message,
+            evidence_t=comp.last_evidence or None,
+        )
+
+    def _restamp(self, comp: Component, now: float) -> Estimate:
+        if comp.plugin is None:
+            return self._warmup_estimate(comp, now, None)
+        return self._estimate(comp, now, comp.last_seq)
+
+    def _publish(self, comp: Component, est: Estimate) -> Estimate:
+        comp.estimate = est
+        comp.history.append(est)
+        return est
+
+    # ------------------------------------------------------ recombination
+    def robots(self) -> list[str]:
+        return sorted({r for r, _ in self.components} | set(self.config.config.robots))
+
+    def robot_state(self, robot: str, now: float) -> RobotState:
+        comps = {c.name: c for c in self.components.values() if c.robot == robot}
+        configured = self.config.config.robots.get(robot)
+        structure: Gate = configured.structure if configured else any_of(comps)
+        children = {
+            name: ChildState(c.estimate.p_failure, c.estimate.level) for name, c in comps.items() if c.estimate
+        }
+        if not structure.children:
+            result_p, level, missing = 0.5, "STALE", ()
+        else:
+            r = evaluate(structure, children)
+            result_p, level, missing = r.p_failure, r.level, r.missing
+        levels = {n: c.estimate.level for n, c in comps.items() if c.estimate}
+        for m in missing:
+            levels.setdefault(m, "STALE")
+        message = f"never seen: {', '.join(missing)}" if missing else ""
+        return RobotState(
+            robot=robot,
+            t=now,
+            p_failure=result_p,
+            level=level,
+            detection="failure" if result_p >= 0.5 else "ok",
+            components=levels,
+            failed=sorted(n for n, c in comps.items() if c.estimate and c.estimate.detection == "failure"),
+            stale=sorted([n for n, lv in levels.items() if lv == "STALE"]),
+            message=message,
+        )
+
+    def fleet_state(self, robot_states: Iterable[RobotState], now: float) -> FleetState:
+        states = {r.robot: r for r in robot_states}
+        structure = self.config.config.fleet.structure or any_of(states)
+        if structure.children:
+            r = evaluate(structure, {n: ChildState(s.p_failure, s.level) for n, s in states.items()})
+            p, level = r.p_failure, r.level
+        else:
+            p, level = 0.0, "STALE"
+        return FleetState(
+            t=now,
+            p_failure=p,
+            expected_failed=expected_failed(s.p_failure for s in states.values()),
+            level=level if states else worst([]),
+            robots={n: s.level for n, s in states.items()},
+        )
+
+    # --------------------------------------------------------------- hints
+    def hints(self, now: float) -> list[Hint]:
+        """Ask agents for faster sampling of components that are uncertain or failing."""
+        out = []
+        s = self.settings
+        for comp in self.components.values():
+            est = comp.estimate
+            if est is None or est.stale or comp.plugin is None:
+                continue
+            if est.p_failure < s.hint_p_failure and est.level == "OK":
+                continue
+            if now - comp.last_hint < s.hint_ttl / 2:
+                continue
+            comp.last_hint = now
+            out.append(
+                Hint(
+                    robot=comp.robot,
+                    component=comp.name,
+                    t=now,
+                    interval=s.hint_interval,
+                    ttl=s.hint_ttl,
+                    reason=f"{est.level.lower()}: p_failure {est.p_failure:.2f}",
+                )
+            )
+        return out

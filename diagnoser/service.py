@@ -1,0 +1,276 @@
+"""The diagnoser service: zenoh around the pure :class:`~diagnoser.engine.DiagnosisEngine`.
+
+Zenoh delivers samples on its own threads. Their callbacks only append the
+raw bytes to a bounded deque and wake the event loop once per burst (one
+``call_soon_threadsafe`` per sample is the slowest hand-over measured on this
+machine); when the deque is full, samples are dropped and counted, so memory
+stays bounded whatever the publishers do. All decoding, filtering and
+publishing happens on the event loop; nothing on it blocks on the network
+(puts use congestion control DROP, queries are answered from zenoh's threads
+out of immutable snapshots).
+
+Published: ``qbfd/<robot>/<component>/estimate`` on every step,
+``qbfd/<robot>/state`` and ``qbfd/fleet`` every slice and whenever a level
+or a detection changes, hints on ``qbfd/<robot>/<component>/hint``.
+Queryable: every one of those keys (wildcards included) from the latest
+values; ``?history=N`` on estimate keys returns the last N estimates.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import zenoh
+
+from common import keys
+from common.errors import DecodeError, InvalidNameError
+from common.schema import Estimate, FleetState, RobotState, decode_observation_fast, encode
+from diagnoser.config import LoadedConfig
+from diagnoser.engine import DiagnosisEngine
+
+log = logging.getLogger("qbfd.diagnoser")
+
+
+@dataclass
+class ServiceCounters:
+    received: int = 0
+    dropped_queue_full: int = 0
+    decode_errors: int = 0
+    bad_keys: int = 0
+    mismatched_keys: int = 0  # payload names another robot/component than its key
+    estimates_published: int = 0
+    queries: int = 0
+
+
+class DiagnoserService:
+    """Runs the engine on an asyncio loop with a zenoh session it is given (and does not close)."""
+
+    def __init__(self, session: zenoh.Session, config: LoadedConfig, clock: Callable[[], float] = time.time):
+        self.session = session
+        self.config = config
+        self.settings = config.settings
+        self.engine = DiagnosisEngine(config)
+        self.clock = clock
+        self.counters = ServiceCounters()
+        self._queue: deque[tuple[str, Any, bytes]] = deque()
+        self._queue_limit = self.settings.queue_size
+        self._wake: asyncio.Event | None = None
+        self._wake_pending = False
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        # read by the queryable on zenoh's threads: list(d.items()) and list(deque)
+        # copy under the GIL in one C call, so a reader never sees a torn state
+        self._latest: dict[str, bytes] = {}
+        self._history: dict[str, deque[bytes]] = {}
+        self._levels: dict[tuple[str, str], tuple[str, str]] = {}
+        self._dirty_states = True
+        self._stop: asyncio.Event | None = None
+        self._declared: list[Any] = []
+
+    # --------------------------------------------------------- zenoh side
+    def _enqueue(self, kind: str, key: Any, payload: bytes) -> None:
+        """Runs on zenoh's threads: only bounded append and a wake-up per burst."""
+        if len(self._queue) >= self._queue_limit:
+            self.counters.dropped_queue_full += 1
+            return
+        self._queue.append((kind, key, payload))
+        if not self._wake_pending and self._loop is not None:
+            self._wake_pending = True
+            try:
+                self._loop.call_soon_threadsafe(self._wake_set)
+            except RuntimeError:  # loop closed during shutdown
+                pass
+
+    def _wake_set(self) -> None:
+        if self._wake is not None:
+            self._wake.set()
+
+    def _on_observation(self, sample: zenoh.Sample) -> None:
+        self._enqueue("obs", str(sample.key_expr), sample.payload.to_bytes())
+
+    def _on_agent(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self._enqueue("agent", str(sample.key_expr), b"1" if alive else b"0")
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        """Runs on zenoh's threads: answer from the snapshots, never touch the engine."""
+        self.counters.queries += 1
+        try:
+            selector = zenoh.KeyExpr(str(query.key_expr))
+            history = query.parameters.get("history")
+            n_history = int(history) if history is not None else 0
+        except (ValueError, zenoh.ZError) as exc:
+            query.reply_err(f"bad query: {exc}".encode())
+            return
+        latest = self._latest
+        for key, payload in list(latest.items()):
+            if not selector.intersects(zenoh.KeyExpr(key)):
+                continue
+            if n_history > 0 and key.endswith("/estimate"):
+                for past in list(self._history.get(key, ()))[-n_history:]:
+                    query.reply(key, past)
+            else:
+                query.reply(key, payload)
+
+    # ---------------------------------------------------------- loop side
+    def _put(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
+            self._publishers[key] = pub
+        pub.put(payload)
+
+    def _emit_estimate(self, est: Estimate) -> None:
+        key = keys.estimate_key(est.robot, est.component)
+        payload = encode(est)
+        self._latest[key] = payload
+        past = self._history.get(key)
+        if past is None:
+            past = self._history[key] = deque(maxlen=self.settings.history)
+        past.append(payload)
+        self._put(key, payload)
+        self.counters.estimates_published += 1
+        marker = (est.level, est.detection)
+        if self._levels.get((est.robot, est.component)) != marker:
+            self._levels[(est.robot, est.component)] = marker
+            self._dirty_states = True
+
+    def _emit_states(self, now: float) -> tuple[list[RobotState], FleetState]:
+        robot_states = [self.engine.robot_state(r, now) for r in self.engine.robots()]
+        for rs in robot_states:
+            key = keys.state_key(rs.robot)
+            payload = encode(rs)
+            self._latest[key] = payload
+            self._put(key, payload)
+        fleet = self.engine.fleet_state(robot_states, now)
+        payload = encode(fleet)
+        self._latest[keys.FLEET_KEY] = payload
+        self._put(keys.FLEET_KEY, payload)
+        self._dirty_states = False
+        return robot_states, fleet
+
+    def _handle(self, kind: str, key: str, payload: bytes, now: float) -> None:
+        if kind == "agent":
+            try:
+                parsed = keys.parse_key(key)
+            except InvalidNameError:
+                return
+            if parsed.kind == "agent" and parsed.robot:
+                log.info("agent of %s %s", parsed.robot, "is up" if payload == b"1" else "is gone")
+                for est in self.engine.agent_alive(parsed.robot, payload == b"1", now):
+                    self._emit_estimate(est)
+            return
+        self.counters.received += 1
+        try:
+            parsed = keys.parse_key(key)
+        except InvalidNameError:
+            self.counters.bad_keys += 1
+            return
+        try:
+            obs = decode_observation_fast(payload)
+        except DecodeError as exc:
+            self.counters.decode_errors += 1
+            if self.counters.decode_errors <= 10 or self.counters.decode_errors % 1000 == 0:
+                log.warning("refused observation on %s (%d so far): %s", key, self.counters.decode_errors, exc)
+            return
+        if (obs.robot, obs.component) != (parsed.robot, parsed.component):
+            # a payload must not speak for another component than its key
+            self.counters.mismatched_keys += 1
+            return
+        self._emit_estimate(self.engine.observe(obs, now))
+
+    async def _drain(self) -> None:
+        assert self._wake is not None and self._stop is not None
+        while not self._stop.is_set():
+            await self._wake.wait()
+            self._wake.clear()
+            self._wake_pending = False
+            handled = 0
+            while self._queue:
+                kind, key, payload = self._queue.popleft()
+                try:
+                    self._handle(kind, key, payload, self.clock())
+                except Exception:  # one bad message never kills the service
+                    log.exception("while handling %s on %s", kind, key)
+                handled += 1
+                if handled % 2000 == 0:
+                    await asyncio.sleep(0)  # let the ticker and shutdown run during a flood
+            if self._dirty_states:
+                self._emit_states(self.clock())
+
+    async def _tick(self) -> None:
+        assert self._stop is not None
+        period = self.settings.slice
+        next_at = time.monotonic()
+        while not self._stop.is_set():
+            next_at += period
+            try:
+                await asyncio.wait_for(self._stop.wait(), timeout=max(0.0, next_at - time.monotonic()))
+                return
+            except asyncio.TimeoutError:
+                pass
+            now = self.clock()
+            try:
+                for est in self.engine.tick(now):
+                    self._emit_estimate(est)
+                self._emit_states(now)
+                for hint in self.engine.hints(now):
+                    self._put(keys.hint_key(hint.robot, hint.component), encode(hint))
+            except Exception:
+                log.exception("during the periodic step")
+
+    def stop(self) -> None:
+        if self._stop is not None and self._loop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+
+    async def run(self, ready: Callable[[], None] | None = None) -> None:
+        """Subscribe, serve and step until :meth:`stop` (or cancellation)."""
+        self._loop = asyncio.get_running_loop()
+        self._wake = asyncio.Event()
+        self._stop = asyncio.Event()
+        s = self.session
+        self._declared = [
+            s.declare_subscriber(keys.ALL_OBS, self._on_observation),
+            s.liveliness().declare_subscriber(keys.ALL_AGENTS, self._on_agent, history=True),
+            s.declare_queryable(f"{keys.PREFIX}/**", self._on_query),
+        ]
+        log.info("diagnoser running: %s", self.config.source)
+        if ready:
+            ready()
+        tasks = [asyncio.create_task(self._drain()), asyncio.create_task(self._tick())]
+        try:
+            await self._stop.wait()
+        finally:
+            self._wake.set()
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            for d in self._declared:
+                try:
+                    d.undeclare()
+                except Exception:
+                    pass
+            for p in self._publishers.values():
+                try:
+                    p.undeclare()
+                except Exception:
+                    pass
+
+
+def run_forever(session: zenoh.Session, config: LoadedConfig) -> None:
+    """Run until SIGINT/SIGTERM (the ``qbfd diagnoser`` command)."""
+
+    async def main() -> None:
+        service = DiagnoserService(session, config)
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, service.stop)
+        await service.run()
+
+    asyncio.run(main())

@@ -1,0 +1,184 @@
+"""The diagnoser's pure core: warm-up, stepping, staleness, plug-in isolation and recombination, with a fake clock."""
+
+from __future__ import annotations
+
+import pytest
+
+from common.schema import Observation
+from diagnoser.config import load_config
+from diagnoser.engine import DiagnosisEngine
+
+
+def obs(seq, t, robot="r1", component="planner", alive=True, **metrics):
+    return Observation(robot=robot, component=component, seq=seq, t=t, interval=1.0, alive=alive, metrics=metrics)
+
+
+NORMAL = {"cpu": 20.0, "memory": 30e6, "threads": 4.0, "msg_rate": 10.0, "console_rate": 2.0}
+DEADLOCK = {"cpu": 0.0, "memory": 30e6, "threads": 4.0, "msg_rate": 0.0, "console_rate": 0.0}
+
+
+def warmed(engine, t0=1000.0, seconds=10, component="planner", robot="r1"):
+    t = t0
+    for i in range(seconds + 1):
+        est = engine.observe(obs(i, t, robot, component, **NORMAL), t)
+        t += 1.0
+    return t, seconds + 1
+
+
+@pytest.fixture
+def engine():
+    return DiagnosisEngine(load_config(overrides={"warmup": 10.0, "stale_after": 5.0}))
+
+
+def test_warmup_is_warn_then_normal_operation_is_ok(engine):
+    """During warm-up the estimate is WARN 'warming up'; afterwards normal readings are OK."""
+    first = engine.observe(obs(0, 1000.0, **NORMAL), 1000.0)
+    assert first.level == "WARN" and "warming up" in first.message and first.posterior == {}
+    t, seq = warmed(engine, 1001.0, 10)
+    est = engine.observe(obs(seq, t, **NORMAL), t)
+    assert est.level == "OK" and est.diagnosis == "ok" and est.detection == "ok"
+    assert abs(sum(est.posterior.values()) - 1) < 1e-9
+
+
+def test_deadlock_readings_are_diagnosed_and_recovery_returns_to_ok(engine):
+    """A few deadlock readings make the MAP diagnosis 'deadlock' (ERROR); normal readings bring it back to OK."""
+    t, seq = warmed(engine)
+    for _ in range(3):
+        est = engine.observe(obs(seq, t, **DEADLOCK), t)
+        t, seq = t + 1, seq + 1
+    assert est.diagnosis == "deadlock" and est.level == "ERROR" and est.detection == "failure"
+    for _ in range(5):
+        est = engine.observe(obs(seq, t, **NORMAL), t)
+        t, seq = t + 1, seq + 1
+    assert est.diagnosis == "ok" and est.level == "OK"
+
+
+def test_crash_is_diagnosed_from_a_dead_process(engine):
+    """alive false with rates at zero and no process metrics is a crash."""
+    t, seq = warmed(engine)
+    for _ in range(3):
+        est = engine.observe(obs(seq, t, alive=False, msg_rate=0.0, console_rate=0.0), t)
+        t, seq = t + 1, seq + 1
+    assert est.diagnosis == "crash"
+
+
+def test_ticks_step_without_evidence_and_staleness_is_never_ok(engine):
+    """With no evidence the tick still steps every slice; after stale_after the estimate is STALE."""
+    t, seq = warmed(engine)
+    engine.observe(obs(seq, t, **NORMAL), t)
+    steps_before = engine.components[("r1", "planner")].counters.predict_steps
+    out = engine.tick(t + 1.0)
+    assert len(out) == 1 and out[0].level == "OK" and not out[0].stale
+    assert engine.components[("r1", "planner")].counters.predict_steps == steps_before + 1
+    out = engine.tick(t + 6.0)
+    assert out[0].stale and out[0].level == "STALE" and "no evidence" in out[0].message
+
+
+def test_agent_gone_makes_its_components_stale(engine):
+    """When the robot's agent liveliness token goes, its components are STALE at once, others untouched."""
+    t, seq = warmed(engine, component="a")
+    warmed(engine, component="b", robot="r2")
+    out = engine.agent_alive("r1", False, t)
+    assert [(e.robot, e.level) for e in out] == [("r1", "STALE")]
+    assert engine.components[("r2", "b")].estimate.level != "STALE"
+    out = engine.agent_alive("r1", True, t)
+    assert out[0].level != "STALE"
+
+
+def test_sequence_gaps_are_counted(engine):
+    """Observations lost between agent and diagnoser show up as a sequence gap count."""
+    t, seq = warmed(engine)
+    engine.observe(obs(seq + 5, t, **NORMAL), t)
+    assert engine.components[("r1", "planner")].counters.seq_gaps == 5
+
+
+def test_a_failing_plugin_is_isolated_as_error(engine, monkeypatch):
+    """A plug-in that raises turns only its component ERROR with the reason; others go on."""
+    t, seq = warmed(engine, component="a")
+    warmed(engine, component="b")
+    comp = engine.components[("r1", "a")]
+
+    def boom(evidence, dt):
+        raise RuntimeError("broken model")
+
+    monkeypatch.setattr(comp.plugin, "step", boom)
+    est = engine.observe(obs(seq, t, component="a", **NORMAL), t)
+    assert est.level == "ERROR" and "broken model" in est.message
+    est_b = engine.observe(obs(seq, t, component="b", **NORMAL), t)
+    assert est_b.level == "OK"
+
+
+def test_robot_and_fleet_state_follow_components(engine):
+    """A deadlocked component fails its robot (series by default) and the fleet counts one failed robot."""
+    t, seq = warmed(engine, component="a")
+    warmed(engine, component="b")
+    warmed(engine, component="c", robot="r2")
+    for _ in range(4):
+        engine.observe(obs(seq, t, component="a", **DEADLOCK), t)
+        t, seq = t + 1, seq + 1
+    r1 = engine.robot_state("r1", t)
+    r2 = engine.robot_state("r2", t)
+    assert r1.level == "ERROR" and r1.failed == ["a"] and r1.detection == "failure"
+    assert r2.detection == "ok"
+    fleet = engine.fleet_state([r1, r2], t)
+    assert fleet.level == "ERROR" and fleet.p_failure > 0.5
+    assert fleet.expected_failed == pytest.approx(r1.p_failure + r2.p_failure)
+
+
+def test_redundant_pair_from_config(tmp_path):
+    """With structure any(sensor, all(a, b)), one failed planner leaves the robot ok; both fail it."""
+    cfg = tmp_path / "d.toml"
+    cfg.write_text(
+        '[diagnoser]\nwarmup = 5.0\n[robots.r1]\nstructure = { gate = "any", children = '
+        '["sensor", { gate = "all", children = ["a", "b"] }] }\n'
+    )
+    engine = DiagnosisEngine(load_config(cfg))
+    t = 1000.0
+    for name in ("sensor", "a", "b"):
+        warmed(engine, t, 6, component=name)
+    t, seq = 1007.0, 7
+    for _ in range(4):
+        engine.observe(obs(seq, t, component="a", **DEADLOCK), t)
+        for name in ("sensor", "b"):
+            engine.observe(obs(seq, t, component=name, **NORMAL), t)
+        t, seq = t + 1, seq + 1
+    state = engine.robot_state("r1", t)
+    assert state.detection == "ok" and state.level == "WARN" and state.failed == ["a"]
+    for _ in range(4):
+        engine.observe(obs(seq, t, component="a", **DEADLOCK), t)
+        engine.observe(obs(seq, t, component="b", **DEADLOCK), t)
+        t, seq = t + 1, seq + 1
+    state = engine.robot_state("r1", t)
+    assert state.detection == "failure" and state.level == "ERROR" and state.failed == ["a", "b"]
+
+
+def test_hints_ask_for_evidence_while_failing(engine):
+    """A failing component gets a hint for faster sampling; a healthy one does not."""
+    t, seq = warmed(engine, component="a")
+    warmed(engine, component="b")
+    for _ in range(3):
+        engine.observe(obs(seq, t, component="a", **DEADLOCK), t)
+        engine.observe(obs(seq, t, component="b", **NORMAL), t)
+        t, seq = t + 1, seq + 1
+    hints = engine.hints(t)
+    assert [(h.component, h.interval) for h in hints] == [("a", 1.0)]
+    assert engine.hints(t + 0.1) == []  # not repeated before half its ttl
+
+
+def test_bad_config_names_file_and_field(tmp_path):
+    """An unknown key, a bad gate or an unknown plug-in stops start-up with the file and field named."""
+    from common.errors import ConfigError
+
+    cfg = tmp_path / "d.toml"
+    cfg.write_text("[diagnoser]\nslise = 1.0\n")
+    with pytest.raises(ConfigError, match="slise"):
+        load_config(cfg)
+    cfg.write_text('[[components]]\nmatch = "*"\nplugin = "nosuch"\n')
+    with pytest.raises(ConfigError, match="nosuch"):
+        load_config(cfg)
+    cfg.write_text('[[components]]\nmatch = "*"\nmodel = "missing.toml"\n')
+    with pytest.raises(ConfigError, match="components\\[0\\].model"):
+        load_config(cfg)
+    cfg.write_text('[[components]]\nmatch = "*"\nplugin = "mmae"\nsettings = { phi = 3.0 }\n')
+    with pytest.raises(ConfigError, match="phi"):
+        load_config(cfg)
