@@ -56,7 +56,7 @@ def border_lines(results: dict, out: Path, level: float = 0.9) -> Path:
     plt = _plt()
     cfg = results["config"]
     mu, v = np.array(cfg["mean_factors"]), np.array(cfg["variance_factors"])
-    fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(6, 5.5), constrained_layout=True)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for colour, (method, grids) in zip(colours, results["grid"].items()):
         z = np.array(grids["diagnosis"]).T
@@ -67,7 +67,7 @@ def border_lines(results: dict, out: Path, level: float = 0.9) -> Path:
     ax.set_xlabel("mean factor μ")
     ax.set_ylabel("variance factor v")
     ax.set_title(f"Border lines of {level:.0%} diagnosis correctness")
-    ax.legend(loc="upper center", fontsize=8)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, fontsize=8)
     path = out / "fig5_border_lines.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -99,6 +99,20 @@ def durations(results: dict, out: Path) -> Path | None:
     return path
 
 
+def main(argv: list[str] | None = None) -> int:
+    """Redraw the figures from a results.json: ``python -m sim.figures RESULTS.json OUTDIR``."""
+    import json
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 2:
+        print("usage: python -m sim.figures RESULTS.json OUTDIR", file=sys.stderr)
+        return 2
+    for path in write_figures(json.loads(Path(args[0]).read_text()), Path(args[1])):
+        print(f"wrote {path}")
+    return 0
+
+
 def write_figures(results: dict, out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = correctness_maps(results, out)
@@ -107,3 +121,7 @@ def write_figures(results: dict, out: Path) -> list[Path]:
     if d is not None:
         paths.append(d)
     return paths
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
