@@ -7,6 +7,7 @@ Subcommands import their modules lazily, so ``qbfd --help`` and a quick
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import sys
@@ -128,7 +129,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------- parser
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser; service modules are imported only for ``command`` (all when None)."""
     parser = argparse.ArgumentParser(
         prog="qbfd",
         description="Runtime failure detection and diagnosis for robot software components.",
@@ -180,11 +182,36 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--fixture", default=None, help="measured process levels (default: sim/fixtures/process_states.json)")
     ev.set_defaults(func=cmd_eval)
 
+    for name, target, help_text in SERVICES:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if command is not None and command != name:
+            continue  # listed for --help; its flags are only needed when it runs
+        module_name, _, prefix = target.partition(":")
+        module = importlib.import_module(module_name)
+        add = getattr(module, f"add_{prefix}arguments" if prefix else "add_arguments")
+        run = getattr(module, f"run_{prefix.rstrip('_')}" if prefix else "run")
+        add(p)
+        p.set_defaults(func=run)
     return parser
 
 
+#: Commands that live with their service: (name, "module[:prefix_]", help).
+#: Each module has add_[prefix_]arguments(parser) and run[_prefix](args),
+#: and keeps heavy imports inside run so that `qbfd --help` stays quick.
+SERVICES = [
+    ("router", "common.router", "open a Zenoh router in-process (default tcp/127.0.0.1:7447)"),
+    ("agent", "agent.cli", "sample component processes on this host and publish observations"),
+    ("diagnoser", "diagnoser.cli", "diagnose every component, publish estimates and robot/fleet state"),
+    ("get", "common.client:get_", "query estimates, robot or fleet state (zenoh get)"),
+    ("watch", "common.client:watch_", "live terminal view of the fleet"),
+    ("sim", "sim.cli", "simulated robots with real failures: run a robot, inject a failure"),
+]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in {name for name, _, _ in SERVICES} else "")
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or EXIT_OK)
