@@ -9,6 +9,8 @@ import threading
 import time
 from typing import Any, Iterable
 
+import zenoh
+
 from common import keys, transport
 from common.errors import DecodeError, InvalidNameError
 from common.schema import Estimate, FleetState, RobotState, decode
@@ -89,7 +91,8 @@ def render(messages: Iterable[Any], now: float, colour: bool = False) -> str:
 def query(session: Any, selector: str, timeout: float = 2.0) -> list[tuple[str, Any]]:
     """All replies to a get, decoded (blocking: call from a thread in async code)."""
     out = []
-    for reply in session.get(selector, timeout=timeout):
+    # no consolidation: a ?history=N query answers N samples on the same key
+    for reply in session.get(selector, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is None:
             out.append(("<error>", reply.err.payload.to_string() if reply.err else "error"))
             continue

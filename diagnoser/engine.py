@@ -261,11 +261,11 @@ class DiagnosisEngine:
     def robot_state(self, robot: str, now: float) -> RobotState:
         comps = {c.name: c for c in self.components.values() if c.robot == robot}
         configured = self.config.config.robots.get(robot)
-        structure: Gate = configured.structure if configured else any_of(comps)
+        structure: Gate | None = configured.structure if configured else (any_of(comps) if comps else None)
         children = {
             name: ChildState(c.estimate.p_failure, c.estimate.level) for name, c in comps.items() if c.estimate
         }
-        if not structure.children:
+        if structure is None:
             result_p, level, missing = 0.5, "STALE", ()
         else:
             r = evaluate(structure, children)
@@ -288,8 +288,8 @@ class DiagnosisEngine:
 
     def fleet_state(self, robot_states: Iterable[RobotState], now: float) -> FleetState:
         states = {r.robot: r for r in robot_states}
-        structure = self.config.config.fleet.structure or any_of(states)
-        if structure.children:
+        structure = self.config.config.fleet.structure or (any_of(states) if states else None)
+        if structure is not None:
             r = evaluate(structure, {n: ChildState(s.p_failure, s.level) for n, s in states.items()})
             p, level = r.p_failure, r.level
         else:

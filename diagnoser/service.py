@@ -202,7 +202,10 @@ class DiagnoserService:
                 if handled % 2000 == 0:
                     await asyncio.sleep(0)  # let the ticker and shutdown run during a flood
             if self._dirty_states:
-                self._emit_states(self.clock())
+                try:
+                    self._emit_states(self.clock())
+                except Exception:  # recombination trouble must not stop the intake
+                    log.exception("while publishing robot and fleet states")
 
     async def _tick(self) -> None:
         assert self._stop is not None

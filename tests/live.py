@@ -1,0 +1,79 @@
+"""Helpers for tests with real zenoh and real processes: a router on a free port, polling, subprocesses."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from common.transport import free_tcp_port, open_session
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def wait_for(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.05) -> Any:
+    """Poll ``predicate`` until it returns something truthy or the deadline passes."""
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        last = predicate()
+        if last:
+            return last
+        time.sleep(interval)  # polling period, not synchronisation: the deadline decides
+    raise AssertionError(f"timed out after {timeout} s waiting for {what} (last: {last!r})")
+
+
+@contextmanager
+def router() -> Iterator[str]:
+    """A zenoh router opened in-process on a free loopback port; yields its endpoint."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    session = open_session("router", connect=[], listen=[endpoint])
+    try:
+        yield endpoint
+    finally:
+        session.close()
+
+
+@contextmanager
+def client(endpoint: str) -> Iterator[Any]:
+    session = open_session("client", connect=[endpoint])
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+@contextmanager
+def qbfd_process(*args: str, env: dict[str, str] | None = None) -> Iterator[subprocess.Popen]:
+    """``python -m common.cli ARGS`` as a subprocess in its own process group; stopped and reaped on exit."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "common.cli", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+        env={**os.environ, **(env or {})},
+    )
+    try:
+        yield proc
+    finally:
+        stop_group(proc)
+
+
+def stop_group(proc: subprocess.Popen, grace: float = 5.0) -> None:
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
