@@ -1,13 +1,14 @@
 # qbfd: two commands set everything up on a fresh machine.
 #   make test   installs (if needed) and runs the whole suite
-#   make demo   runs the live demo on loopback (once the live service exists)
+#   make demo   runs the live demo on loopback (DURATION=240 seconds by default)
 
 PYTHON ?= python3
+DURATION ?= 240
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test demo bench clean
+.PHONY: install test demo clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,6 +20,11 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# router, two simulated robots with a failure schedule, agents, diagnoser and
+# the live view on loopback; prints live correctness and detection latency
+demo: $(STAMP)
+	$(PY) -m common.cli sim demo --duration $(DURATION)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build *.egg-info
