@@ -1,0 +1,174 @@
+"""Measure what one component-sample costs the agent, next to a psutil baseline.
+
+::
+
+    python -m agent.bench [--processes 20] [--rounds 300]
+
+Starts ``--processes`` sleeping processes and, round after round, samples
+every one of them with each method in turn, so that all methods share the
+same machine noise. CPU time is the process's own (``time.process_time``:
+user + system of every thread, zenoh's included), reported per
+component-sample as the median over rounds, with the 10th and 90th
+percentiles:
+
+``psutil oneshot``   the baseline of the project's measurements: cpu_percent,
+                     memory_info, num_threads, num_fds, num_ctx_switches,
+                     io_counters, in one ``oneshot()``
+``agent /proc``      :meth:`ProcessWatch.sample`: the agent's reads and rates
+``agent, no put``    :meth:`Agent.sample` with a put that does nothing
+``agent sample``     :meth:`Agent.sample`: the above, the rate policy, a
+                     validated Observation, msgpack, and a DROP put through
+                     a client session to a router (in another process) with
+                     a subscriber: the real path
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import time
+
+import psutil
+
+from agent.config import AgentConfig
+from agent.procfs import Procfs
+from agent.sampler import ProcessWatch
+from agent.selector import Selector, resolve
+from agent.service import Agent
+from common.transport import free_tcp_port, open_session
+
+
+_ROUTER = """
+import sys, threading, time
+from common.transport import open_session
+count = [0]
+lock = threading.Lock()
+def on_sample(_sample):
+    with lock:
+        count[0] += 1
+with open_session("router", connect=[], listen=[sys.argv[1]]) as router:
+    subscriber = router.declare_subscriber("qbfd/**", on_sample)
+    print("ready", flush=True)
+    sys.stdin.read()
+    time.sleep(0.5)  # let the last observations in flight arrive
+    print(count[0], flush=True)
+    subscriber.undeclare()
+"""
+
+
+class _NoPublisher:
+    def put(self, _payload: bytes) -> None:
+        pass
+
+
+def _psutil_baseline(processes: list[psutil.Process]) -> None:
+    for process in processes:
+        with process.oneshot():
+            process.cpu_percent()
+            process.memory_info()
+            process.num_threads()
+            process.num_fds()
+            process.num_ctx_switches()
+            process.io_counters()
+
+
+def _percentiles(values: list[float]) -> tuple[float, float, float]:
+    ordered = sorted(values)
+    low = ordered[len(ordered) // 10]
+    high = ordered[(len(ordered) * 9) // 10]
+    return low, statistics.median(ordered), high
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m agent.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--processes", type=int, default=20, help="sleeping processes sampled per round")
+    parser.add_argument("--rounds", type=int, default=300, help="rounds per method")
+    args = parser.parse_args(argv)
+
+    sleepers = [
+        subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"]) for _ in range(args.processes)
+    ]
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    # the router (and its subscriber) run in a process of their own, so that
+    # only the agent's side of a put is in this process's CPU time
+    router = subprocess.Popen(
+        [sys.executable, "-c", _ROUTER, endpoint], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert router.stdout is not None and router.stdin is not None
+        router.stdout.readline()  # "ready"
+        with open_session("client", connect=[endpoint]) as session:
+            procfs = Procfs()
+            watches = [
+                ProcessWatch(f"c{i}", (lambda s=Selector.parse(f"pid:{p.pid}"): resolve(s, procfs)), procfs)
+                for i, p in enumerate(sleepers)
+            ]
+            config = AgentConfig.model_validate(
+                {
+                    "robot": "bench",
+                    "components": {f"c{i}": {"watch": f"pid:{p.pid}"} for i, p in enumerate(sleepers)},
+                }
+            )
+            agent = Agent(config, session)
+            agent.start()
+            agent.prime()
+            processes = [psutil.Process(p.pid) for p in sleepers]
+            _psutil_baseline(processes)  # first cpu_percent() call only primes
+
+            def agent_proc() -> None:
+                now = time.monotonic()
+                for watch in watches:
+                    watch.sample(now)
+
+            # the same agent with a put that does nothing: what zenoh's share is
+            quiet = Agent(config, session)
+            for component in quiet.components:
+                component.publisher = _NoPublisher()  # type: ignore[assignment]
+            quiet.prime()
+
+            def agent_sample_unpublished() -> None:
+                now = time.monotonic()
+                for component in quiet.components:
+                    quiet.sample(component, now)
+
+            def agent_sample() -> None:
+                now = time.monotonic()
+                for component in agent.components:
+                    agent.sample(component, now)
+
+            methods = {
+                "psutil oneshot": lambda: _psutil_baseline(processes),
+                "agent /proc": agent_proc,
+                "agent, no put": agent_sample_unpublished,
+                "agent sample": agent_sample,
+            }
+            costs: dict[str, list[float]] = {name: [] for name in methods}
+            for _ in range(args.rounds):
+                for name, method in methods.items():
+                    start = time.process_time()
+                    method()
+                    costs[name].append((time.process_time() - start) / args.processes * 1e6)
+            agent.close()
+            for component in quiet.components:
+                component.publisher = None
+            quiet.close()
+        received = router.communicate("", timeout=30)[0].strip()
+    finally:
+        if router.poll() is None:
+            router.kill()
+        router.wait()
+        for sleeper in sleepers:
+            sleeper.kill()
+            sleeper.wait()
+    print(f"CPU per component-sample, µs ({args.processes} processes x {args.rounds} rounds, median [p10, p90]):")
+    for name, values in costs.items():
+        low, median, high = _percentiles(values)
+        print(f"  {name:<16} {median:7.1f}  [{low:.1f}, {high:.1f}]")
+    print(f"  (observations received through the router: {received})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,162 @@
+"""``qbfd agent`` / ``python -m agent``: the host agent's command line.
+
+``add_arguments(parser)`` declares the flags and ``run(args)`` runs the
+agent until SIGINT or SIGTERM, returning the exit status: 0 after a clean
+stop, 2 for bad configuration (the message names the file or flag, the
+field and the value).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+
+from common import transport
+from common.errors import QbfdError
+
+__all__ = ["add_arguments", "build_parser", "main", "run"]
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+
+log = logging.getLogger("qbfd.agent")
+
+
+def _assignment(what: str):
+    def parse(text: str) -> tuple[str, str]:
+        name, sep, value = text.partition("=")
+        if not sep or not name or not value:
+            raise argparse.ArgumentTypeError(f"expected NAME={what}, got {text!r}")
+        return name, value
+
+    parse.__name__ = f"NAME={what}"  # what argparse shows in its messages
+    return parse
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``qbfd agent``."""
+    parser.add_argument("--config", metavar="FILE.toml", default=None, help="configuration file (TOML)")
+    parser.add_argument("--robot", metavar="R", default=None, help="robot this host belongs to")
+    components = parser.add_argument_group("components (repeatable; flags add to the configuration file)")
+    components.add_argument(
+        "--watch",
+        metavar="NAME=SELECTOR",
+        type=_assignment("SELECTOR"),
+        action="append",
+        default=[],
+        help="watch an existing process: pid:N, name:PROCNAME, cmd:REGEX (on the joined command line) or pidfile:PATH",
+    )
+    components.add_argument(
+        "--exec",
+        metavar="NAME=COMMAND",
+        type=_assignment("COMMAND"),
+        action="append",
+        default=[],
+        help="start and supervise COMMAND (split like a shell); its output is passed through and counted",
+    )
+    components.add_argument(
+        "--topic",
+        metavar="NAME=KEYEXPR",
+        type=_assignment("KEYEXPR"),
+        action="append",
+        default=[],
+        help="count samples per second on a zenoh key expression the component publishes on",
+    )
+    components.add_argument(
+        "--log",
+        metavar="NAME=PATH",
+        type=_assignment("PATH"),
+        action="append",
+        default=[],
+        help="count lines appended to a log file the component writes (survives rotation)",
+    )
+    rate = parser.add_argument_group("sampling")
+    rate.add_argument("--min-interval", metavar="S", type=_seconds, default=None, help="fastest sampling interval (default 1.0)")
+    rate.add_argument("--max-interval", metavar="S", type=_seconds, default=None, help="slowest sampling interval (default 5.0)")
+    output = parser.add_mutually_exclusive_group()
+    output.add_argument("-v", "--verbose", action="store_true", help="log debug messages too")
+    output.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
+    transport.add_arguments(parser)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m agent",
+        description="qbfd host agent: samples robot software components and publishes observations over zenoh.",
+    )
+    add_arguments(parser)
+    return parser
+
+
+def _configure_logging(args: argparse.Namespace) -> None:
+    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    logger = logging.getLogger("qbfd.agent")
+    logger.setLevel(level)
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("qbfd agent: %(levelname)s: %(message)s"))
+        logger.addHandler(handler)
+        logger.propagate = False
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the agent described by ``args`` until SIGINT/SIGTERM; the exit status."""
+    # imported here so that `qbfd --help` does not pay for zenoh start-up
+    from agent.config import load_config
+    from agent.service import Agent, StopSignal, stop_children
+    from agent.supervisor import spawn
+
+    _configure_logging(args)
+    stop = StopSignal()
+    stop.install()
+    children = {}
+    try:
+        try:
+            config = load_config(
+                args.config,
+                robot=args.robot,
+                watch=args.watch,
+                exec_=args.exec,
+                topics=args.topic,
+                logs=args.log,
+                min_interval=args.min_interval,
+                max_interval=args.max_interval,
+            )
+            # Children first: their pre-exec hook (death signal) is only safe
+            # while this process has one thread, i.e. before zenoh starts.
+            for name, spec in config.components.items():
+                argv = spec.argv
+                if argv is not None:
+                    children[name] = spawn(name, argv)
+            session = transport.open_session("client", connect=args.connect, config_file=args.zenoh_config)
+        except QbfdError as exc:
+            print(f"qbfd agent: error: {exc}", file=sys.stderr, flush=True)
+            return EXIT_USAGE
+        with session:  # closing the session explicitly: an open one can hang the interpreter at exit
+            agent = Agent(config, session, children, stop=stop)
+            try:
+                agent.start()
+                agent.run()
+            finally:
+                agent.close()
+        log.info("stopped")
+        return EXIT_OK
+    finally:
+        stop_children(children, config.grace_period if children else 0.0, stop)
+        stop.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build_parser().parse_args(argv))

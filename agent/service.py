@@ -1,0 +1,470 @@
+"""The host agent: samples every component when due and publishes observations.
+
+Scheduling is one loop on the main thread around a ``selectors`` selector.
+It waits for whichever comes first: the next component due, output from a
+supervised child (relayed at once, so the child never blocks on a full
+pipe), a hint, or a signal. Why not a thread per component: sampling costs
+tens of µs, so threads would only add switching and locking. Why not
+asyncio: nothing here awaits anything (``/proc`` reads and DROP puts never
+block), and handing zenoh callbacks to an event loop one
+``call_soon_threadsafe`` at a time is the slowest receive pattern measured
+on this machine; zenoh callbacks here only count, or queue a hint and wake
+the selector through a socket.
+
+Each component is isolated: whatever goes wrong while sampling it is
+logged, counted, and the component is sampled again at its next turn.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import selectors
+import signal
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import zenoh
+
+from agent.config import AgentConfig, ComponentConfig
+from agent.console import LogFollower, PipeRelay
+from agent.counters import EventCounter, RateReader
+from agent.procfs import ProcessGone, Procfs
+from agent.rate import RatePolicy, SamplingRate
+from agent.sampler import ProcessWatch
+from agent.selector import Resolution, Selector, own_lineage, resolve
+from agent.supervisor import Child
+from common.errors import DecodeError
+from common.keys import agent_key, hint_key, obs_key
+from common.schema import Hint, Observation, decode_hint, encode
+
+__all__ = ["Agent", "MonitoredComponent", "StopSignal", "stop_children"]
+
+log = logging.getLogger("qbfd.agent")
+
+# Errors of one component are logged in full the first few times, then
+# only every so often, so that a persistent fault cannot flood the log.
+_LOG_FIRST = 3
+_LOG_EVERY = 1000
+
+
+def _worth_logging(count: int) -> bool:
+    return count <= _LOG_FIRST or count % _LOG_EVERY == 0
+
+
+class StopSignal:
+    """SIGINT/SIGTERM turned into a flag and a readable socket for the selector."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.reader, self._writer = socket.socketpair()
+        self.reader.setblocking(False)
+        self._writer.setblocking(False)
+        self._previous: dict[int, object] = {}
+        self._previous_wakeup: int | None = None
+
+    @property
+    def requested(self) -> bool:
+        return self.count > 0
+
+    def request(self, *_args: object) -> None:
+        self.count += 1
+        try:
+            self._writer.send(b"\0")
+        except (BlockingIOError, OSError):
+            pass  # already readable, or closing: the flag is what counts
+
+    def install(self) -> None:
+        """Handle SIGINT and SIGTERM (main thread only)."""
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            self._previous[signum] = signal.signal(signum, self.request)
+
+    def drain(self) -> None:
+        try:
+            while self.reader.recv(512):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+
+    def restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)  # type: ignore[arg-type]
+        self._previous.clear()
+
+    def close(self) -> None:
+        self.restore()
+        self.reader.close()
+        self._writer.close()
+
+
+@dataclass
+class MonitoredComponent:
+    """What the agent holds for one component between its samples."""
+
+    name: str
+    watch: ProcessWatch
+    rate: SamplingRate
+    child: Child | None = None
+    log_file: LogFollower | None = None
+    messages: EventCounter | None = None
+    message_rate: RateReader = field(default_factory=RateReader)
+    console_rate: RateReader = field(default_factory=RateReader)
+    bad_hints: EventCounter = field(default_factory=EventCounter)
+    seq: int = 0
+    errors: int = 0
+    last_sample: float = 0.0
+    next_due: float = 0.0
+    publisher: zenoh.Publisher | None = None
+    subscribers: list[zenoh.Subscriber] = field(default_factory=list)
+
+    @property
+    def has_console(self) -> bool:
+        return self.child is not None or (self.log_file is not None and self.log_file.present)
+
+    def console_lines(self) -> int:
+        lines = self.child.lines if self.child is not None else 0
+        if self.log_file is not None:
+            lines += self.log_file.lines
+        return lines
+
+
+def _finder(selector: Selector, procfs: Procfs, exclude: frozenset[int]) -> Callable[[], Resolution]:
+    return lambda: resolve(selector, procfs, exclude)
+
+
+def _child_finder(child: Child, procfs: Procfs) -> Callable[[], Resolution]:
+    def find() -> Resolution:
+        # a supervised child is known by its pid, but only while it has not
+        # been reaped: after that, the pid may name someone else
+        if child.poll() is not None:
+            return Resolution(())
+        try:
+            stat = procfs.stat(child.pid)
+        except (ProcessGone, OSError, ValueError):
+            return Resolution(())
+        return Resolution(() if stat.dead else (stat,))
+
+    return find
+
+
+class Agent:
+    """Samples the components of ``config`` and publishes their observations on ``session``.
+
+    Parameters
+    ----------
+    config:
+        The validated configuration.
+    session:
+        An open zenoh session; the agent declares on it and undeclares in
+        :meth:`close`, the caller closes it.
+    children:
+        The supervised children of the ``exec`` components, by name.
+    stop:
+        Where the request to stop comes from.
+    procfs, monotonic, wall:
+        The procfs root and the clocks (scheduling, and source time ``t``).
+    """
+
+    def __init__(
+        self,
+        config: AgentConfig,
+        session: zenoh.Session,
+        children: dict[str, Child] | None = None,
+        *,
+        stop: StopSignal | None = None,
+        procfs: Procfs | None = None,
+        monotonic: Callable[[], float] = time.monotonic,
+        wall: Callable[[], float] = time.time,
+    ) -> None:
+        self.config = config
+        self.robot = config.robot
+        self._session = session
+        self._children = dict(children or {})
+        self._stop = stop or StopSignal()
+        self._owns_stop = stop is None
+        self._procfs = procfs or Procfs()
+        self._monotonic = monotonic
+        self._wall = wall
+        self._selector = selectors.DefaultSelector()
+        self._wake_reader, self._wake_writer = socket.socketpair()
+        self._wake_reader.setblocking(False)
+        self._wake_writer.setblocking(False)
+        # hints arrive on zenoh threads and are applied on the loop's
+        # (deque append/popleft are atomic)
+        self._hints: collections.deque[tuple[MonitoredComponent, Hint]] = collections.deque()
+        self._token: zenoh.LivelinessToken | None = None
+        exclude = own_lineage(self._procfs)
+        policy = config.rate_policy()
+        self.components: list[MonitoredComponent] = []
+        for name, spec in config.components.items():
+            self.components.append(self._component(name, spec, policy, exclude))
+
+    def _component(
+        self, name: str, spec: ComponentConfig, policy: RatePolicy, exclude: frozenset[int]
+    ) -> MonitoredComponent:
+        child = self._children.get(name)
+        if child is not None:
+            find = _child_finder(child, self._procfs)
+        else:
+            assert spec.selector is not None
+            find = _finder(spec.selector, self._procfs, exclude)
+        return MonitoredComponent(
+            name=name,
+            watch=ProcessWatch(name, find, self._procfs),
+            rate=SamplingRate(policy),
+            child=child,
+            log_file=LogFollower(spec.log, f"component {name}") if spec.log else None,
+            messages=EventCounter() if spec.topics else None,
+        )
+
+    # ------------------------------------------------------------ zenoh
+    def start(self) -> None:
+        """Declare publishers, subscribers and the liveliness token."""
+        session = self._session
+        for component in self.components:
+            spec = self.config.components[component.name]
+            component.publisher = session.declare_publisher(
+                obs_key(self.robot, component.name), congestion_control=zenoh.CongestionControl.DROP
+            )
+            component.subscribers.append(
+                session.declare_subscriber(
+                    hint_key(self.robot, component.name), lambda sample, c=component: self._on_hint(c, sample)
+                )
+            )
+            for topic in spec.topics:
+                # the counter itself is the callback: it counts and never decodes
+                component.subscribers.append(session.declare_subscriber(topic, component.messages))
+        self._token = session.liveliness().declare_token(agent_key(self.robot))
+        log.info(
+            "robot %s: watching %d component(s): %s",
+            self.robot, len(self.components), ", ".join(c.name for c in self.components),
+        )
+
+    def _on_hint(self, component: MonitoredComponent, sample: zenoh.Sample) -> None:
+        """Zenoh callback: queue a valid hint for the loop; count and log a bad one."""
+        try:
+            hint = decode_hint(sample.payload.to_bytes())
+            if hint.robot != self.robot or hint.component != component.name:
+                raise DecodeError(
+                    f"hint for {hint.robot}/{hint.component} arrived on the key of {self.robot}/{component.name}"
+                )
+        except Exception as exc:  # DecodeError for anything wrong with the payload; never let a callback raise
+            component.bad_hints.add()
+            count = component.bad_hints.count
+            if _worth_logging(count):
+                log.warning("component %s: bad hint ignored (%d so far): %s", component.name, count, exc)
+            return
+        self._hints.append((component, hint))
+        try:
+            self._wake_writer.send(b"\0")
+        except (BlockingIOError, OSError):
+            pass  # the loop is already due to wake
+
+    def _apply_hints(self) -> None:
+        while self._hints:
+            component, hint = self._hints.popleft()
+            now, wall = self._monotonic(), self._wall()
+            # the hint holds until t + ttl on the agent's clock, and never
+            # longer than ttl after it arrived, whatever the sender's clock says
+            until = now + min(hint.t + hint.ttl - wall, hint.ttl)
+            if until <= now:
+                log.debug("component %s: expired hint ignored", component.name)
+                continue
+            component.rate.request(hint.interval, until, now)
+            due = component.last_sample + component.rate.next_interval(now)
+            component.next_due = min(component.next_due, max(now, due))
+            log.debug(
+                "component %s: hint: every %.3g s for %.3g s (%s)",
+                component.name, hint.interval, until - now, hint.reason or "no reason given",
+            )
+
+    # ------------------------------------------------------------- loop
+    def _register_relays(self) -> None:
+        for child in self._children.values():
+            for relay in child.relays:
+                if not relay.closed:
+                    self._selector.register(relay.fd, selectors.EVENT_READ, self._relay_reader(relay))
+
+    def _relay_reader(self, relay: PipeRelay) -> Callable[[], None]:
+        def on_readable() -> None:
+            relay.read_available()
+            if relay.closed:
+                self._selector.unregister(relay.fd)
+
+        return on_readable
+
+    def _drain_wake(self) -> None:
+        try:
+            while self._wake_reader.recv(512):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+
+    def _observe(self, component: MonitoredComponent, now: float) -> tuple[bool, dict[str, float]]:
+        """Take one sample of ``component``: its liveness and metrics."""
+        alive, metrics = component.watch.sample(now)
+        elapsed = now - component.last_sample
+        if component.child is not None:
+            for relay in component.child.relays:
+                relay.read_available()  # lines up to now count in this interval
+        if component.log_file is not None:
+            component.log_file.poll()
+        if component.has_console:
+            metrics["console_rate"] = component.console_rate.rate(component.console_lines(), elapsed)
+        if component.messages is not None:
+            metrics["msg_rate"] = component.message_rate.rate(component.messages.count, elapsed)
+        return alive, metrics
+
+    def prime(self) -> None:
+        """A first, unpublished sample of each component: the start of the first interval."""
+        now = self._monotonic()
+        for component in self.components:
+            try:
+                component.last_sample = now
+                self._observe(component, now)
+            except Exception:  # isolation: one component must not stop the others
+                component.errors += 1
+                log.exception("component %s: first sample failed", component.name)
+            component.last_sample = now
+            component.next_due = now + component.rate.next_interval(now)
+
+    def sample(self, component: MonitoredComponent, now: float) -> None:
+        """Sample ``component`` at ``now``, publish its observation, schedule the next."""
+        try:
+            alive, metrics = self._observe(component, now)
+            component.rate.update(metrics, alive)
+            observation = Observation(
+                robot=self.robot,
+                component=component.name,
+                seq=component.seq,
+                t=self._wall(),
+                interval=now - component.last_sample,
+                alive=alive,
+                metrics=metrics,
+            )
+            assert component.publisher is not None
+            component.publisher.put(encode(observation))
+            component.seq += 1
+        except Exception:  # isolation: one component must not stop the others
+            component.errors += 1
+            if _worth_logging(component.errors):
+                log.exception("component %s: sample failed (%d so far)", component.name, component.errors)
+        component.last_sample = now
+        component.next_due = now + component.rate.next_interval(now)
+
+    def run(self) -> None:
+        """Sample components as they fall due, until a stop is requested."""
+        self._selector.register(self._wake_reader, selectors.EVENT_READ, self._drain_wake)
+        self._selector.register(self._stop.reader, selectors.EVENT_READ, self._stop.drain)
+        self._register_relays()
+        self.prime()
+        while not self._stop.requested:
+            now = self._monotonic()
+            # a scan rather than a heap: a host has tens of components, and
+            # hints move due times around
+            due = min(c.next_due for c in self.components)
+            for key, _events in self._selector.select(max(0.0, due - now)):
+                key.data()
+            if self._stop.requested:
+                break
+            self._apply_hints()
+            now = self._monotonic()
+            for component in self.components:
+                if component.next_due <= now:
+                    self.sample(component, now)
+
+    def close(self) -> None:
+        """Undeclare everything declared on the session (the caller closes it)."""
+        for component in self.components:
+            for entity in (*component.subscribers, component.publisher):
+                if entity is not None:
+                    try:
+                        entity.undeclare()
+                    except Exception as exc:  # zenoh's ZError when the session is already closed
+                        log.debug("undeclare failed: %s", exc)
+            component.subscribers.clear()
+            component.publisher = None
+            component.watch.close()
+            if component.log_file is not None:
+                component.log_file.close()
+            if component.bad_hints.count or component.errors:
+                log.info(
+                    "component %s: %d observations, %d sampling errors, %d bad hints",
+                    component.name, component.seq, component.errors, component.bad_hints.count,
+                )
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception as exc:
+                log.debug("undeclare of the liveliness token failed: %s", exc)
+            self._token = None
+        self._selector.close()
+        self._wake_reader.close()
+        self._wake_writer.close()
+        if self._owns_stop:
+            self._stop.close()
+
+
+def stop_children(
+    children: dict[str, Child] | list[Child], grace: float, stop: StopSignal | None = None, poll: float = 0.05
+) -> None:
+    """Stop supervised children: SIGTERM to each group, SIGKILL after ``grace`` s.
+
+    Their output is relayed until they are gone. A further stop request
+    (a second Ctrl-C) cuts the grace period short.
+    """
+    children = list(children.values()) if isinstance(children, dict) else list(children)
+    if not children:
+        return
+    signals_before = stop.count if stop is not None else 0
+    with selectors.DefaultSelector() as selector:
+        for child in children:
+            for relay in child.relays:
+                if not relay.closed:
+                    selector.register(relay.fd, selectors.EVENT_READ, relay)
+        for child in children:
+            child.stopping = True
+            if child.poll() is None:
+                log.info("component %s: stopping pid %d (SIGTERM)", child.component, child.pid)
+            child.signal_group(signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        while True:
+            # a group outlives its leader if the child spawned processes of its own
+            pending = [c for c in children if c.poll() is None or _group_exists(c.pid)]
+            remaining = deadline - time.monotonic()
+            if not pending or remaining <= 0:
+                break
+            if stop is not None and stop.count > signals_before:
+                log.warning("stop requested again: killing supervised children now")
+                break
+            # child exit is not selectable without pidfds, so poll it, relaying meanwhile
+            for key, _events in selector.select(min(poll, remaining)):
+                relay = key.data
+                relay.read_available()
+                if relay.closed:
+                    selector.unregister(relay.fd)
+        for child in pending:
+            log.warning("component %s: pid %d still running after %.3g s: SIGKILL", child.component, child.pid, grace)
+            child.signal_group(signal.SIGKILL)
+        for child in children:
+            try:
+                child.process.wait(timeout=max(grace, 1.0))
+            except Exception:
+                log.error("component %s: pid %d did not exit after SIGKILL", child.component, child.pid)
+            child.poll()
+            for relay in child.relays:
+                relay.read_available()
+            child.close()
+
+
+def _group_exists(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -1,0 +1,129 @@
+"""Tests of agent.config: the TOML file and flags, validated at load with precise errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from agent.cli import build_parser
+from agent.config import AgentConfig, load_config
+from common.errors import ConfigError
+
+GOOD = """
+robot = "r1"
+min_interval = 0.5
+max_interval = 4
+
+[floors]
+cpu = 3.0
+
+[components.nav]
+watch = "cmd:nav_node"
+topics = ["rt/nav/**"]
+log = "/var/log/nav.log"
+
+[components.planner]
+exec = ["planner", "--fast"]
+"""
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "agent.toml"
+    path.write_text(text)
+    return path
+
+
+def test_good_file_loads_with_defaults(tmp_path: Path):
+    """A valid file gives its values, the defaults for the rest, and a matching rate policy."""
+    config = load_config(write(tmp_path, GOOD))
+    assert config.robot == "r1"
+    assert (config.min_interval, config.max_interval, config.threshold, config.grace_period) == (0.5, 4.0, 0.25, 5.0)
+    nav, planner = config.components["nav"], config.components["planner"]
+    assert str(nav.selector) == "cmd:nav_node" and nav.topics == ["rt/nav/**"]
+    assert planner.argv == ["planner", "--fast"] and planner.selector is None
+    policy = config.rate_policy()
+    assert policy.floors == {"cpu": 3.0} and policy.min_interval == 0.5
+
+
+def test_flags_alone_and_flags_over_the_file(tmp_path: Path):
+    """Flags build a configuration on their own, and add to or replace what the file says."""
+    args = build_parser().parse_args(
+        ["--robot", "r2", "--watch", "a=pid:1", "--exec", "b=sleep 'ten seconds'", "--topic", "a=x/y", "--topic", "a=x/z"]
+    )
+    config = load_config(robot=args.robot, watch=args.watch, exec_=args.exec, topics=args.topic)
+    assert config.components["a"].topics == ["x/y", "x/z"]
+    assert config.components["b"].argv == ["sleep", "ten seconds"]
+    merged = load_config(
+        write(tmp_path, GOOD), robot="r9", exec_=[("nav", "nav --sim")], topics=[("nav", "rt/odom")], max_interval=9.0
+    )
+    nav = merged.components["nav"]
+    assert merged.robot == "r9" and merged.max_interval == 9.0
+    assert nav.watch is None and nav.argv == ["nav", "--sim"]  # --exec replaced the file's watch
+    assert nav.topics == ["rt/nav/**", "rt/odom"]
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ('robot = "r1"\n[components.a]\nwatch = "proc:x"\n', "components.a.watch: invalid selector 'proc:x'"),
+        ('robot = "r1"\n[components.a]\nwatch = "pid:1"\nexec = "x"\n', "components.a: needs exactly one of watch"),
+        ('robot = "r1"\n[components.a]\n', "components.a: needs exactly one of watch"),
+        ('robot = "r/1"\n[components.a]\nwatch = "pid:1"\n', "robot: robot name 'r/1' contains '/'"),
+        ('robot = "r1"\n[components."a b"]\nwatch = "pid:1"\n', "components.a b: component name 'a b' contains ' '"),
+        ('robot = "r1"\nmin_interval = 0\n[components.a]\nwatch = "pid:1"\n', "min_interval: input should be greater than 0, got 0"),
+        ('robot = "r1"\nmin_interval = true\n[components.a]\nwatch = "pid:1"\n', "min_interval: input should be a valid number, got True"),
+        ('robot = "r1"\nmin_interval = 9\n[components.a]\nwatch = "pid:1"\n', "min_interval 9.0 is above max_interval 5.0"),
+        ('robot = "r1"\nspeed = 2\n[components.a]\nwatch = "pid:1"\n', "speed: unknown field (value 2)"),
+        ('robot = "r1"\n[components.a]\nwatch = "pid:1"\ntopics = ["a//b"]\n', "components.a.topics.0: 'a//b' is not a zenoh key expression"),
+        ('robot = "r1"\n[components.a]\nexec = ""\n', "components.a.exec: empty command"),
+        ('robot = "r1"\n[floors]\ncpu = -1\n[components.a]\nwatch = "pid:1"\n', "floors.cpu: input should be greater than or equal to 0"),
+        ('robot = "r1"\n[components]\n', "no components"),
+        ('[components.a]\nwatch = "pid:1"\n', "robot: missing"),
+        ("robot = \n", "invalid TOML"),
+    ],
+)
+def test_file_errors_name_file_field_and_value(tmp_path: Path, text: str, expected: str):
+    """Each invalid file is refused with a message naming the file, the field and the value."""
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as caught:
+        load_config(path)
+    message = str(caught.value)
+    assert message.startswith(str(path))
+    assert expected in message
+
+
+def test_flag_errors_name_the_flag():
+    """A bad value given by a flag is reported against that flag."""
+    with pytest.raises(ConfigError, match=r"--watch nav=cmd:\(: components.nav.watch: invalid selector"):
+        load_config(robot="r1", watch=[("nav", "cmd:(")])
+    with pytest.raises(ConfigError, match=r"--robot r#1: robot: robot name"):
+        load_config(robot="r#1", watch=[("nav", "pid:1")])
+    with pytest.raises(ConfigError, match=r"--topic a=a//b: components.a.topics.1: 'a//b' is not a zenoh key"):
+        load_config(robot="r1", watch=[("a", "pid:1")], topics=[("a", "x/y"), ("a", "a//b")])
+    with pytest.raises(ConfigError, match="configuration file not found"):
+        load_config("/nonexistent/agent.toml")
+
+
+def test_argparse_refuses_malformed_assignments(capsys: pytest.CaptureFixture[str]):
+    """--watch without NAME= and a non-positive interval are usage errors."""
+    parser = build_parser()
+    for argv, expected in (
+        (["--watch", "pid:1"], "expected NAME=SELECTOR, got 'pid:1'"),
+        (["--min-interval", "0"], "must be a finite number of seconds > 0"),
+        (["--max-interval", "nan"], "must be a finite number of seconds > 0"),
+    ):
+        with pytest.raises(SystemExit) as caught:
+            parser.parse_args(argv)
+        assert caught.value.code == 2
+        assert expected in capsys.readouterr().err
+
+
+def test_example_configuration_is_valid():
+    """The example file shipped with the agent loads, and shows the defaults it claims to show."""
+    example = Path(__file__).resolve().parents[1] / "agent" / "agent.example.toml"
+    config = load_config(example)
+    defaults = AgentConfig.model_fields
+    for name in ("min_interval", "max_interval", "growth", "threshold", "grace_period"):
+        assert getattr(config, name) == defaults[name].default, name
+    assert set(config.components) == {"navigation", "planner"}

@@ -1,0 +1,333 @@
+"""The agent as a real subprocess, against a real zenoh router opened in this process."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import psutil
+import pytest
+
+from common.keys import agent_key, hint_key, obs_key
+from common.schema import Hint, Observation, decode_observation, encode
+from common.transport import free_tcp_port, open_session
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the agent reads Linux /proc")
+
+ROOT = Path(__file__).resolve().parents[1]
+SLEEPER = "import time; time.sleep(120)"
+
+
+def wait_for(predicate: Callable[[], Any], timeout: float = 15.0, what: str = "condition") -> Any:
+    """Poll ``predicate`` until it returns something truthy; fail after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        result = predicate()
+        if result:
+            return result
+        time.sleep(0.01)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+class Router:
+    """The in-process zenoh router the agents connect to."""
+
+    def __init__(self) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.session = open_session("router", connect=[], listen=[self.endpoint])
+
+    def observations(self, robot: str, component: str) -> Observations:
+        return Observations(self.session, obs_key(robot, component))
+
+
+class Observations:
+    """Every observation published on one key, decoded, in arrival order."""
+
+    def __init__(self, session, key: str) -> None:
+        self._lock = threading.Lock()
+        self.items: list[Observation] = []
+        self.keys: set[str] = set()
+        self._subscriber = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        observation = decode_observation(sample.payload.to_bytes())
+        with self._lock:
+            self.items.append(observation)
+            self.keys.add(str(sample.key_expr))
+
+    def snapshot(self) -> list[Observation]:
+        with self._lock:
+            return list(self.items)
+
+    def wait(self, predicate: Callable[[list[Observation]], Any], what: str, timeout: float = 15.0) -> Any:
+        return wait_for(lambda: predicate(self.snapshot()), timeout, what)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+class AgentProcess:
+    """``python -m agent`` as a subprocess, its stdout and stderr collected line by line."""
+
+    def __init__(self, router: Router, *args: str) -> None:
+        env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "agent", "--connect", router.endpoint, *args],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        self.stdout: list[str] = []
+        self.stderr: list[str] = []
+        self._readers = [
+            threading.Thread(target=self._collect, args=(self.process.stdout, self.stdout), daemon=True),
+            threading.Thread(target=self._collect, args=(self.process.stderr, self.stderr), daemon=True),
+        ]
+        for reader in self._readers:
+            reader.start()
+
+    @staticmethod
+    def _collect(stream, lines: list[str]) -> None:
+        for line in stream:
+            lines.append(line.decode("utf-8", "replace").rstrip("\n"))
+
+    def wait_exit(self, timeout: float = 15.0) -> int:
+        code = self.process.wait(timeout=timeout)
+        for reader in self._readers:
+            reader.join(timeout=5)
+        return code
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+        self.wait_exit()
+        for stream in (self.process.stdout, self.process.stderr):
+            stream.close()
+
+    def log(self) -> str:
+        return "\n".join(self.stderr)
+
+
+def running(pid: int) -> bool:
+    """True while ``pid`` is a process that is not a zombie."""
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
+
+
+@pytest.fixture(scope="module")
+def router():
+    router = Router()
+    yield router
+    router.session.close()
+
+
+@pytest.fixture
+def cleanup():
+    """Processes and subscribers to get rid of at the end of a test, whatever happens."""
+    agents: list[AgentProcess] = []
+    others: list[subprocess.Popen] = []
+    closers: list[Callable[[], None]] = []
+    yield agents, others, closers
+    for agent in agents:
+        agent.stop()
+    for process in others:
+        if process.poll() is None:
+            process.kill()
+        process.wait(timeout=10)
+    for close in closers:
+        close()
+
+
+def python_command(code: str) -> str:
+    """A shell-quoted command running ``code`` with this interpreter, unbuffered."""
+    import shlex
+
+    return shlex.join([sys.executable, "-u", "-c", textwrap.dedent(code)])
+
+
+def test_observations_liveliness_and_death(router: Router, cleanup):
+    """Observations arrive on the component's key with seq 0, 1, 2...; dead means no process metrics; the token lives with the agent."""
+    agents, others, closers = cleanup
+    robot = "live1"
+    tokens: list[tuple[str, str]] = []
+    liveliness = router.session.liveliness().declare_subscriber(
+        agent_key(robot), lambda s: tokens.append((str(s.kind), str(s.key_expr))), history=True
+    )
+    closers.append(liveliness.undeclare)
+    sleeper = subprocess.Popen([sys.executable, "-c", SLEEPER])
+    others.append(sleeper)
+    observations = router.observations(robot, "sleeper")
+    closers.append(observations.close)
+    agent = AgentProcess(
+        router, "--robot", robot, "--watch", f"sleeper=pid:{sleeper.pid}", "--topic", "sleeper=live1/topics/**",
+        "--exec", f"child={python_command(SLEEPER)}", "--min-interval", "0.2", "--max-interval", "0.4",
+    )
+    agents.append(agent)
+
+    items = observations.wait(lambda items: items if len(items) >= 4 else None, "four observations")
+    assert observations.keys == {"qbfd/live1/sleeper/obs"}
+    assert [o.seq for o in items[:4]] == [0, 1, 2, 3]
+    for observation in items[:4]:
+        assert (observation.robot, observation.component, observation.alive) == (robot, "sleeper", True)
+        assert {"cpu", "memory", "threads", "fds", "msg_rate"} <= set(observation.metrics)
+        assert observation.metrics["msg_rate"] == 0.0
+        assert 0.15 < observation.interval < 0.8
+        assert abs(observation.t - time.time()) < 30
+    assert observation.metrics["memory"] == pytest.approx(psutil.Process(sleeper.pid).memory_info().rss, rel=0.2)
+    wait_for(lambda: any("PUT" in kind for kind, _ in tokens), what="the liveliness token")
+
+    sleeper.kill()
+    sleeper.wait()
+    dead = observations.wait(lambda items: next((o for o in items if not o.alive), None), "an observation of the death")
+    # missing evidence, not zero: no process metrics, but the message rate is still known
+    assert set(dead.metrics) == {"msg_rate"}
+    seqs = [o.seq for o in observations.snapshot()]
+    assert seqs == list(range(len(seqs)))
+
+    child_pid = wait_for(lambda: _child_pid(agent.process.pid), what="the supervised child")
+    agent.process.kill()  # SIGKILL: no clean-up code runs in the agent
+    agent.wait_exit()
+    wait_for(lambda: any("DELETE" in kind for kind, _ in tokens), what="the liveliness token to go")
+    wait_for(lambda: not running(child_pid), what="the child to die with the agent")
+
+
+def _child_pid(pid: int) -> int | None:
+    children = psutil.Process(pid).children()
+    return children[0].pid if children else None
+
+
+def test_exec_passes_output_through_and_counts_console_rate(router: Router, cleanup):
+    """A supervised child's stdout and stderr lines reach the agent's own, and console_rate counts them."""
+    agents, _others, closers = cleanup
+    robot = "live2"
+    observations = router.observations(robot, "talker")
+    closers.append(observations.close)
+    talker = python_command(
+        """
+        import sys, time
+        print("to stderr, once", file=sys.stderr)
+        next_line = time.monotonic()
+        for n in range(100000):
+            print(f"talker line {n}")
+            next_line += 0.05
+            time.sleep(max(0.0, next_line - time.monotonic()))
+        """
+    )
+    agent = AgentProcess(router, "--robot", robot, "--exec", f"talker={talker}", "--min-interval", "0.5", "--max-interval", "1")
+    agents.append(agent)
+    items = observations.wait(lambda items: items if len(items) >= 3 else None, "three observations")
+    rates = [o.metrics["console_rate"] for o in items[1:3]]
+    assert all(14.0 <= rate <= 24.0 for rate in rates), rates  # 20 lines/s
+    wait_for(lambda: "talker line 10" in agent.stdout, what="the child's stdout on the agent's")
+    assert "to stderr, once" in agent.stderr
+    numbers = [int(line.split()[-1]) for line in agent.stdout if line.startswith("talker line")]
+    assert numbers == list(range(len(numbers)))  # whole lines, in order, none lost
+
+
+def test_topic_rate_is_counted(router: Router, cleanup):
+    """Samples published at 20 Hz on the component's key read as msg_rate near 20."""
+    agents, others, closers = cleanup
+    robot = "live3"
+    sleeper = subprocess.Popen([sys.executable, "-c", SLEEPER])
+    others.append(sleeper)
+    observations = router.observations(robot, "driver")
+    closers.append(observations.close)
+    agent = AgentProcess(
+        router, "--robot", robot, "--watch", f"driver=pid:{sleeper.pid}", "--topic", "driver=live3/scan/**",
+        "--min-interval", "0.5", "--max-interval", "0.5",
+    )
+    agents.append(agent)
+    observations.wait(lambda items: items, "a first observation (subscriptions declared)")
+    publisher = router.session.declare_publisher("live3/scan/front")
+    closers.append(publisher.undeclare)
+    started = time.time()
+    deadline = time.monotonic() + 15.0
+    next_put = time.monotonic()
+    while time.monotonic() < deadline:
+        publisher.put(b"\x00" * 200)
+        # observations whose whole interval lies in the publishing period
+        during = [o for o in observations.snapshot() if o.t - o.interval > started + 0.05]
+        if len(during) >= 3:
+            break
+        next_put += 0.05  # paced on a deadline, so that the rate stays 20 Hz whatever put costs
+        time.sleep(max(0.0, next_put - time.monotonic()))
+    else:
+        raise AssertionError("no observations while publishing")
+    rates = [o.metrics["msg_rate"] for o in during]
+    assert all(14.0 <= rate <= 26.0 for rate in rates), rates
+
+
+def test_hint_shortens_the_interval_and_bad_hints_are_survived(router: Router, cleanup, tmp_path: Path):
+    """A hint brings the interval down to the one requested until it expires; a garbage hint is logged and ignored."""
+    agents, others, closers = cleanup
+    robot = "live4"
+    sleeper = subprocess.Popen([sys.executable, "-c", SLEEPER])
+    others.append(sleeper)
+    config = tmp_path / "agent.toml"
+    config.write_text(
+        f'robot = "{robot}"\nmin_interval = 0.2\nmax_interval = 2.0\ngrowth = 3.0\n'
+        f'[components.planner]\nwatch = "pid:{sleeper.pid}"\n'
+    )
+    observations = router.observations(robot, "planner")
+    closers.append(observations.close)
+    agent = AgentProcess(router, "--config", str(config))
+    agents.append(agent)
+    observations.wait(lambda items: items and items[-1].interval > 1.8, "the interval to reach its maximum")
+
+    key = hint_key(robot, "planner")
+    router.session.put(key, b"\xc1 not msgpack")
+    wait_for(lambda: "bad hint ignored" in agent.log(), what="the bad hint to be logged")
+    sent = time.time()
+    hint = Hint(robot=robot, component="planner", t=sent, interval=0.25, ttl=2.0, reason="test")
+    router.session.put(key, encode(hint))
+    hinted = observations.wait(
+        lambda items: [o for o in items if o.t > sent][:4] if len([o for o in items if o.t > sent]) >= 4 else None,
+        "four observations after the hint",
+    )
+    assert hinted[0].t - sent < 0.5  # the hint is applied at once, not after the 2 s interval
+    assert all(o.interval < 0.4 for o in hinted[1:]), [o.interval for o in hinted]
+    expired = observations.wait(
+        lambda items: next((o for o in items if o.t > sent + 2.5 and o.interval > 1.0), None), "the hint to expire"
+    )
+    assert expired.alive and agent.process.poll() is None
+
+
+def test_sigterm_leaves_no_orphans(router: Router, cleanup, tmp_path: Path):
+    """On SIGTERM the agent stops its child and the child's own child, with SIGKILL after the grace period."""
+    agents, _others, closers = cleanup
+    robot = "live5"
+    config = tmp_path / "agent.toml"
+    config.write_text(f'robot = "{robot}"\ngrace_period = 0.5\n')
+    stubborn = python_command(
+        f"""
+        import signal, subprocess, sys, time
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        grandchild = subprocess.Popen([sys.executable, "-c", {SLEEPER!r}])
+        print("pids", grandchild.pid)
+        time.sleep(120)
+        """
+    )
+    observations = router.observations(robot, "stubborn")
+    closers.append(observations.close)
+    agent = AgentProcess(router, "--config", str(config), "--exec", f"stubborn={stubborn}", "--min-interval", "0.2")
+    agents.append(agent)
+    line = wait_for(lambda: next((x for x in agent.stdout if x.startswith("pids ")), None), what="the pids")
+    grandchild = int(line.split()[1])
+    child = _child_pid(agent.process.pid)
+    observations.wait(lambda items: items, "a first observation")
+    assert running(child) and running(grandchild)
+    agent.process.send_signal(signal.SIGTERM)
+    assert agent.wait_exit() == 0
+    assert not running(child) and not running(grandchild)
+    assert "SIGKILL" in agent.log()
