@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,18 +19,12 @@ from pathlib import Path
 
 import zenoh
 
+from common.transport import free_tcp_port
 from sim.component import control_key, out_key, session_config
 
 __all__ = ["ComponentProcess", "TopicWatch", "free_tcp_port", "loopback_endpoint", "observer_session"]
 
 _REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_tcp_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (bound to port 0, then released)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def loopback_endpoint(port: int | None = None) -> str:

@@ -16,7 +16,7 @@ from common.transport import free_tcp_port, open_session
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def wait_for(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.05) -> Any:
+def wait_for(predicate: Callable[[], Any], timeout: float = 15.0, what: str = "condition", interval: float = 0.05) -> Any:
     """Poll ``predicate`` until it returns something truthy or the deadline passes."""
     deadline = time.monotonic() + timeout
     last = None

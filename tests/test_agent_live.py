@@ -19,22 +19,12 @@ import pytest
 from common.keys import agent_key, hint_key, obs_key
 from common.schema import Hint, Observation, decode_observation, encode
 from common.transport import free_tcp_port, open_session
+from tests.live import wait_for
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the agent reads Linux /proc")
 
 ROOT = Path(__file__).resolve().parents[1]
 SLEEPER = "import time; time.sleep(120)"
-
-
-def wait_for(predicate: Callable[[], Any], timeout: float = 15.0, what: str = "condition") -> Any:
-    """Poll ``predicate`` until it returns something truthy; fail after ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        result = predicate()
-        if result:
-            return result
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 class Router:

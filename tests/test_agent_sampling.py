@@ -17,6 +17,7 @@ import pytest
 from agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, parse_io, parse_stat, parse_statm
 from agent.sampler import ProcessWatch
 from agent.selector import Selector, own_lineage, resolve
+from tests.live import wait_for
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads Linux /proc")
 
@@ -249,17 +250,6 @@ def spawn():
 
 SLEEPER = "import sys, time; time.sleep(60)"
 BUSY = "import sys\nwhile True: pass"
-
-
-def wait_for(predicate, timeout: float = 10.0, what: str = "condition"):
-    """Poll ``predicate`` until it returns something truthy; fail after ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        result = predicate()
-        if result:
-            return result
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def started(procfs: Procfs, pid: int, marker: str) -> bool:
