@@ -68,7 +68,11 @@ class TransitionPower:
     (T = V diag(λ) V⁻¹) and T^x = V diag(λ^x) V⁻¹. The eq. (14) chain is a star
     around the ok state, hence reversible, so its eigenvalues are real; with
     per-slice probabilities below one half they are also positive and λ^x is
-    well defined. For a matrix where that fails (complex or non-positive
+    well defined. A fractional power of a stochastic matrix need not be
+    stochastic: where eq. (14) has zeros (no failure-to-failure transition)
+    T^x has tiny negative entries, which are clipped and the rows
+    renormalised, so T^½·T^½ equals T only to about the size of those
+    entries (3e-4 for r = 0.1). For a matrix where the eigenvalues fail (complex or non-positive
     eigenvalues, possible in a hand-written compiled model) x is rounded to
     whole slices, which is exact at integers and never invents probability.
     """
