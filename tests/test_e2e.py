@@ -123,6 +123,12 @@ def test_wildcard_get_returns_exactly_the_robots_components(system):
         cwd=ROOT, capture_output=True, text=True, timeout=30,
     )
     assert "fleet:" in table.stdout and "planner" in table.stdout and "r1" in table.stdout
+    watch = subprocess.run(
+        [sys.executable, "-m", "common.cli", "watch", "--once", "--connect", endpoint],
+        cwd=ROOT, capture_output=True, text=True, timeout=30,
+    )
+    assert watch.returncode == 0, watch.stderr
+    assert "EVIDENCE AGE" in watch.stdout and all(c in watch.stdout for c in COMPONENTS)
 
 
 def test_agent_watches_a_process_it_did_not_start_by_name(system, tmp_path):
