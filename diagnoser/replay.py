@@ -162,7 +162,9 @@ def replay(
             t0 = t
         if method is None:
             if t < t0 + warmup:
-                baseline.add(evidence)
+                # as the live diagnoser: only a running process says what normal is
+                if evidence.get("alive", 1.0) != 0.0:
+                    baseline.add({k: v for k, v in evidence.items() if k != "alive"})
                 if prior_model is None:
                     # any compile gives the states and prior; bins are not used
                     prior_model = loaded.compile(None).model
