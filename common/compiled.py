@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+from bisect import bisect_right
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,14 @@ class CompiledObservation:
     edges: np.ndarray
     cpt: np.ndarray
     levels: tuple[str, ...] = ()
+    # the hot path bins one scalar at a time: bisect on a list beats numpy
+    # there by an order of magnitude, and contiguous columns avoid a strided view
+    _edge_list: list[float] = field(default_factory=list, compare=False, repr=False)
+    _columns: tuple[np.ndarray, ...] = field(default=(), compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_edge_list", [float(e) for e in self.edges])
+        object.__setattr__(self, "_columns", tuple(np.ascontiguousarray(c) for c in np.asarray(self.cpt).T))
 
     @property
     def n_bins(self) -> int:
@@ -59,7 +68,11 @@ class CompiledObservation:
 
     def bin(self, value: float) -> int:
         """Index of the bin holding ``value`` (a value on an edge goes up)."""
-        return int(np.searchsorted(self.edges, value, side="right"))
+        return bisect_right(self._edge_list, value)
+
+    def likelihood(self, value: float) -> np.ndarray:
+        """P(bin(value) | each state), shape (S,): the CPT column of the value's bin."""
+        return self._columns[bisect_right(self._edge_list, value)]
 
     def bins(self, values: np.ndarray) -> np.ndarray:
         """Vectorised :meth:`bin`."""

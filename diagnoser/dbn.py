@@ -156,8 +156,7 @@ class QbfdFilter:
             i = self.model.observation_index(name)
             if i is None or value is None:
                 continue
-            obs = self.model.observations[i]
-            likelihood *= obs.cpt[:, obs.bin(value)]
+            likelihood *= self.model.observations[i].likelihood(value)
         posterior = self.belief * likelihood
         total = posterior.sum()
         if total <= IMPOSSIBLE_EVIDENCE:
