@@ -12,7 +12,6 @@ The child is not restarted when it exits: its exit is the evidence
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import os
 import shlex
@@ -24,33 +23,16 @@ from typing import BinaryIO
 
 from agent.console import PipeRelay
 from common.errors import ConfigError
+from common.process import death_signal_setter
 
 __all__ = ["Child", "spawn"]
 
 log = logging.getLogger("qbfd.agent")
 
-_PR_SET_PDEATHSIG = 1
-
 
 def _death_signal_setter() -> Callable[[], None] | None:
     """A pre-exec hook asking the kernel to SIGTERM the child when the agent dies."""
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        prctl = libc.prctl
-    except (OSError, AttributeError):
-        return None
-    parent = os.getpid()
-
-    def set_death_signal() -> None:
-        # runs in the child between fork and exec: no locks, no allocation
-        # beyond the call itself
-        prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-        if os.getppid() != parent:  # the agent died before the prctl: too late to ask
-            os._exit(1)
-
-    return set_death_signal
+    return death_signal_setter(signal.SIGTERM)
 
 
 class Child:

@@ -361,6 +361,38 @@ class Baseline:
         return {n: v for n in self.samples if (v := self.value(n)) is not None}
 
 
+class WarmUp:
+    """Learning a baseline from normal operation, the same way in replay and in the live diagnoser.
+
+    The warm-up starts with the first sample of a running process (samples of
+    a dead one say nothing about normal operation and are left out), lasts
+    ``seconds``, and ends only once ``min_samples`` samples were seen.
+    """
+
+    def __init__(self, seconds: float, min_samples: int = 5):
+        self.seconds = seconds
+        self.min_samples = min_samples
+        self.baseline = Baseline()
+        self.started: float | None = None
+
+    def add(self, evidence: Mapping[str, float], alive: bool, t: float) -> None:
+        if not alive:
+            return
+        if self.started is None:
+            self.started = t
+        self.baseline.add({k: v for k, v in evidence.items() if k != "alive"})
+
+    @property
+    def samples(self) -> int:
+        return max((self.baseline.count(n) for n in self.baseline.samples), default=0)
+
+    def done(self, t: float) -> bool:
+        return self.started is not None and t - self.started >= self.seconds and self.samples >= self.min_samples
+
+    def left(self, t: float) -> float:
+        return self.seconds if self.started is None else max(0.0, self.seconds - (t - self.started))
+
+
 @dataclass(frozen=True)
 class CompileResult:
     """A compiled model and the observations left out of it, with reasons."""

@@ -50,7 +50,8 @@ def make_config(
             config = zenoh.Config.from_file(str(path))
         except Exception as exc:  # zenoh raises its own ZError with the parser's message
             raise ConfigError(f"{path}: invalid zenoh configuration: {exc}") from None
-        scouting_from_file = "multicast" in (json.loads(config.get_json("scouting")) or {})
+        # unset fields read as null, so only an explicit true/false counts as the file's choice
+        scouting_from_file = json.loads(config.get_json("scouting/multicast/enabled")) is not None
     else:
         config = zenoh.Config()
         scouting_from_file = False

@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=float, default=None, metavar="S", help="seconds to learn a baseline (default 30)")
     parser.add_argument("--slice", type=float, default=None, metavar="S", help="time slice in seconds (default 1)")
     parser.add_argument(
-        "--stale-after", type=float, default=None, metavar="S", help="no evidence for S seconds: STALE (default 15)"
+        "--stale-after", type=float, default=None, metavar="S", help="no evidence for S seconds: STALE (default: 3 x the agent's longest recent interval, at least 15)"
     )
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
     transport.add_arguments(parser)

@@ -7,7 +7,7 @@ machine::
     [diagnoser]
     slice = 1.0           # seconds per time slice: predict-only steps at least this often
     warmup = 30.0         # seconds of normal operation a baseline is learned from
-    stale_after = 15.0    # no fresh evidence for this long: STALE (default 3 x the agents' max interval)
+    stale_after = 15.0    # no fresh evidence for this long: STALE (default: 3 x the agent's longest interval)
 
     [[components]]        # first match wins; glob over "robot/component" or "component"
     match = "*/planner*"
@@ -47,7 +47,11 @@ class ServiceSettings(_Strict):
     warmup: float = Field(default=30.0, ge=0)
     #: At least this many samples of normal operation before the baseline is used.
     warmup_min_samples: int = Field(default=5, ge=1)
-    stale_after: float = Field(default=15.0, gt=0)
+    #: No fresh evidence for this long: STALE. None: three times the longest
+    #: sampling interval the component's agent used lately, at least 15 s.
+    stale_after: float | None = Field(default=None, gt=0)
+    #: Components tracked at most; observations for more are counted and dropped.
+    max_components: int = Field(default=100_000, ge=1)
     #: P(failure) from which an estimate is WARN (below the MAP alarm at 0.5).
     warn_p_failure: float = Field(default=0.2, gt=0, lt=0.5)
     #: While P(failure) is above this, the agent is asked for faster sampling.

@@ -72,9 +72,11 @@ class TransitionPower:
     stochastic: where eq. (14) has zeros (no failure-to-failure transition)
     T^x has tiny negative entries, which are clipped and the rows
     renormalised, so T^½·T^½ equals T only to about the size of those
-    entries (3e-4 for r = 0.1). For a matrix where the eigenvalues fail (complex or non-positive
-    eigenvalues, possible in a hand-written compiled model) x is rounded to
-    whole slices, which is exact at integers and never invents probability.
+    entries (3e-4 for r = 0.1). For a matrix where that fails (complex or
+    non-positive eigenvalues, possible in a hand-written compiled model) only
+    whole slices can be applied: :meth:`advance` carries the remaining
+    fraction to the next step, so many short steps still add up to the right
+    number of transitions.
     """
 
     def __init__(self, transition: np.ndarray):
@@ -87,6 +89,20 @@ class TransitionPower:
             self._eigvals = eigvals.real
             self._v = eigvecs.real
             self._v_inv = np.linalg.inv(self._v)
+
+    def advance(self, belief: np.ndarray, slices: float, carry: float = 0.0) -> tuple[np.ndarray, float]:
+        """``belief`` moved on by ``slices``; returns it and the fraction still to apply later.
+
+        The carry is always 0 when fractional powers exist.
+        """
+        if self.fractional:
+            # the same arithmetic as the batched form, so both agree to the last bit
+            return self.apply(belief[None, :], np.array([slices]))[0], 0.0
+        total = carry + max(0.0, slices)
+        whole = int(total)
+        if whole:
+            belief = belief @ np.linalg.matrix_power(self.transition, whole)
+        return belief, total - whole
 
     def matrix(self, slices: float) -> np.ndarray:
         """T^slices (a stochastic matrix; rows renormalised against round-off)."""
@@ -102,7 +118,8 @@ class TransitionPower:
         """Rows of ``belief`` (m, S) each advanced by its own number of slices (m,)."""
         slices = np.asarray(slices, dtype=float)
         if not self.fractional:
-            return np.stack([b @ self.matrix(x) for b, x in zip(belief, slices)])
+            # whole slices only (no carry kept per row here): rounded
+            return np.stack([b @ np.linalg.matrix_power(self.transition, max(0, int(round(x)))) for b, x in zip(belief, slices)])
         out = ((belief @ self._v) * self._eigvals[None, :] ** slices[:, None]) @ self._v_inv
         out = np.clip(out, 0.0, None)
         return out / out.sum(axis=1, keepdims=True)
@@ -134,15 +151,16 @@ class QbfdFilter:
         # belief @ T is transitionᵀ · belief: row i of T is where state i goes
         self._transition = model.transition.astype(float)
         self._power: TransitionPower | None = None  # built on first fractional step
+        self._carry = 0.0  # slices not yet applied (only without fractional powers)
 
     def predict(self, slices: float = 1.0) -> None:
         """Advance ``slices`` time slices: belief ← (T^slices)ᵀ · belief."""
-        if slices == 1.0:
+        if slices == 1.0 and not self._carry:
             self.belief = self.belief @ self._transition
         else:
             if self._power is None:
                 self._power = TransitionPower(self._transition)
-            self.belief = self.belief @ self._power.matrix(slices)
+            self.belief, self._carry = self._power.advance(self.belief, slices, self._carry)
         self.steps += 1
 
     def update(self, evidence: Mapping[str, float]) -> None:
@@ -214,6 +232,7 @@ class BatchedQbfdFilter:
         self._missing_bin = k_max
         self._obs_index = np.arange(n_obs)
         self._transition = model.transition.astype(float)
+        self._power = TransitionPower(self._transition)
 
     @property
     def n(self) -> int:
@@ -229,10 +248,16 @@ class BatchedQbfdFilter:
             out[present, i] = o.bins(col[present])
         return out
 
-    def step(self, bins: np.ndarray, rows: np.ndarray | None = None) -> None:
-        """Predict and update the components ``rows`` (all when None) with ``bins``."""
+    def step(self, bins: np.ndarray, rows: np.ndarray | None = None, slices: np.ndarray | None = None) -> None:
+        """Predict and update the components ``rows`` (all when None) with ``bins``.
+
+        ``slices`` (m,) gives each row's elapsed time in slices (one each when None).
+        """
         sel = slice(None) if rows is None else rows
-        predicted = self.belief[sel] @ self._transition
+        if slices is None:
+            predicted = self.belief[sel] @ self._transition
+        else:
+            predicted = self._power.apply(self.belief[sel], slices)
         gather = np.where(bins < 0, self._missing_bin, bins)
         likelihood = self._table[self._obs_index, gather].prod(axis=1)  # (m, S)
         posterior = predicted * likelihood
@@ -245,9 +270,13 @@ class BatchedQbfdFilter:
             self.rejected_updates[idx] += 1
         self.belief[sel] = posterior / total
 
-    def predict(self, rows: np.ndarray | None = None) -> None:
+    def predict(self, rows: np.ndarray | None = None, slices: np.ndarray | None = None) -> None:
+        """Predict-only step of ``rows``, one slice each or ``slices`` (m,) each."""
         sel = slice(None) if rows is None else rows
-        self.belief[sel] = self.belief[sel] @ self._transition
+        if slices is None:
+            self.belief[sel] = self.belief[sel] @ self._transition
+        else:
+            self.belief[sel] = self._power.apply(self.belief[sel], slices)
 
     def p_failure(self) -> np.ndarray:
         return 1.0 - self.belief[:, 0]

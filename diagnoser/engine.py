@@ -10,9 +10,15 @@ learned from alive samples for ``warmup`` seconds and at least
 ``warmup_min_samples`` samples; estimates are WARN "warming up"), then
 *running* (the plug-in is stepped on every observation, with the time
 elapsed since its previous step, and at least once per slice without
-evidence). No fresh evidence for ``stale_after`` seconds, or the robot's
-agent gone, makes it STALE; a plug-in that raises makes it ERROR. Nothing
+evidence). No fresh evidence for ``stale_after`` seconds (by default three
+times the longest sampling interval the component's agent used lately), or
+the robot's agent gone, makes it STALE; a plug-in that raises, returns
+something invalid, or a model that does not compile makes it ERROR. Nothing
 reads as OK that is not known to be OK.
+
+Time: ``now`` is a monotonic clock, so elapsed time and staleness survive
+steps of the wall clock; the ``t`` stamps of what is published are wall
+time, ``now + wall_offset``, with the offset kept current by the service.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Iterable
 
-from common.model import Baseline
+from common.model import WarmUp
 from common.schema import Estimate, FleetState, Hint, Observation, RobotState
 from diagnoser.config import LoadedConfig, ResolvedRule
 from diagnoser.plugins import DiagnosisPlugin, PluginEstimate, create
@@ -34,6 +40,7 @@ log = logging.getLogger("qbfd.diagnoser")
 @dataclass
 class ComponentCounters:
     observations: int = 0
+    agent_restarts: int = 0
     seq_gaps: int = 0  # observations lost between agent and diagnoser (seq jumps)
     out_of_order: int = 0
     plugin_errors: int = 0
@@ -48,8 +55,7 @@ class Component:
     name: str
     rule: ResolvedRule
     first_seen: float
-    baseline: Baseline = field(default_factory=Baseline)
-    warmup_started: float | None = None
+    warm: WarmUp | None = None  # set when the component is created
     plugin: DiagnosisPlugin | None = None
     last_step: float = 0.0
     last_evidence: float = 0.0
@@ -61,7 +67,9 @@ class Component:
     history: deque = field(default_factory=lambda: deque(maxlen=300))
     counters: ComponentCounters = field(default_factory=ComponentCounters)
     last_hint: float = -1e18
+    last_publish: float = -1e18
     dropped_observations: tuple[str, ...] = ()
+    intervals: deque = field(default_factory=lambda: deque(maxlen=20))
 
 
 class DiagnosisEngine:
@@ -72,37 +80,44 @@ class DiagnosisEngine:
         self.settings = config.settings
         self.components: dict[tuple[str, str], Component] = {}
         self.agents_gone: set[str] = set()
-        self.decode_errors = 0
+        self.wall_offset = 0.0  # wall time minus monotonic time; see the module docstring
+        self.refused_components = 0  # beyond max_components: counted, not tracked
 
     # ----------------------------------------------------------- evidence
-    def observe(self, obs: Observation, now: float) -> Estimate:
-        """Take one observation into account; returns the component's new estimate."""
+    def observe(self, obs: Observation, now: float) -> Estimate | None:
+        """Take one observation into account; returns the component's new estimate.
+
+        None when the observation is not used: out of order, or a new
+        component beyond ``max_components``.
+        """
         comp = self._component(obs.robot, obs.component, now)
+        if comp is None:
+            return None
         c = comp.counters
         c.observations += 1
         if comp.last_seq is not None:
             if obs.seq <= comp.last_seq:
-                if obs.seq < comp.last_seq - 1000 or obs.seq == 0:
-                    # the agent restarted: its sequence began again
-                    comp.last_seq = None
+                if obs.t > comp.last_source_t:
+                    # a lower sequence number with a later source time: the agent
+                    # restarted and counts from 0 again (its first samples may be lost)
+                    c.agent_restarts += 1
                 else:
                     c.out_of_order += 1
-                    return comp.estimate or self._warmup_estimate(comp, now, obs)
+                    return None
             elif obs.seq > comp.last_seq + 1:
                 c.seq_gaps += obs.seq - comp.last_seq - 1
+        comp.intervals.append(obs.interval)
         comp.last_seq = obs.seq
         comp.last_source_t = obs.t
         comp.last_evidence = now
         evidence = dict(obs.metrics)
         evidence["alive"] = 1.0 if obs.alive else 0.0
         if comp.plugin is None:
-            if obs.alive:
-                if comp.warmup_started is None:
-                    comp.warmup_started = now
-                comp.baseline.add({k: v for k, v in evidence.items() if k != "alive"})
-            if self._warmup_done(comp, now):
-                self._start(comp, now)
-            else:
+            if comp.error:  # the model could not be compiled: nothing to diagnose with
+                return self._publish(comp, self._warmup_estimate(comp, now, obs))
+            assert comp.warm is not None
+            comp.warm.add(evidence, obs.alive, now)
+            if not (comp.warm.done(now) and self._start(comp, now)):
                 return self._publish(comp, self._warmup_estimate(comp, now, obs))
         assert comp.plugin is not None
         names = comp.plugin.model.observation_names
@@ -122,7 +137,7 @@ class DiagnosisEngine:
                 out.append(self._step(comp, None, now, comp.last_seq))
             elif comp.estimate is not None and stale != comp.estimate.stale:
                 out.append(self._publish(comp, self._restamp(comp, now)))
-            elif comp.plugin is None and comp.estimate is not None and now - comp.estimate.t >= slice_s:
+            elif comp.plugin is None and comp.estimate is not None and now - comp.last_publish >= slice_s:
                 out.append(self._publish(comp, self._restamp(comp, now)))
         return out
 
@@ -135,12 +150,17 @@ class DiagnosisEngine:
         return [self._publish(c, self._restamp(c, now)) for c in self.components.values() if c.robot == robot and c.estimate]
 
     # ------------------------------------------------------------ helpers
-    def _component(self, robot: str, name: str, now: float) -> Component:
+    def _component(self, robot: str, name: str, now: float) -> Component | None:
         key = (robot, name)
         comp = self.components.get(key)
         if comp is None:
+            if len(self.components) >= self.settings.max_components:
+                # memory stays bounded whatever names publishers invent
+                self.refused_components += 1
+                return None
             rule = self.config.rule_for(robot, name)
             comp = Component(robot, name, rule, first_seen=now)
+            comp.warm = WarmUp(self.settings.warmup, self.settings.warmup_min_samples)
             comp.history = deque(maxlen=self.settings.history)
             self.components[key] = comp
             log.info("new component %s/%s: model %s, plug-in %s", robot, name, rule.model.source, rule.plugin)
@@ -148,19 +168,22 @@ class DiagnosisEngine:
                 self._start(comp, now)
         return comp
 
-    def _warmup_done(self, comp: Component, now: float) -> bool:
-        if comp.warmup_started is None:
+    def _start(self, comp: Component, now: float) -> bool:
+        """Compile the model (with the learned baseline) and create the plug-in; False if that fails."""
+        try:
+            assert comp.warm is not None
+            result = comp.rule.model.compile(comp.warm.baseline if comp.rule.model.needs_baseline else None)
+            plugin = create(comp.rule.plugin, result.model, comp.rule.settings)
+        except Exception as exc:  # a model that does not fit this component: ERROR, never stuck in warm-up
+            comp.error = f"model {comp.rule.model.source} could not be used: {exc}"
+            log.error("%s/%s: %s", comp.robot, comp.name, comp.error)
             return False
-        samples = max((comp.baseline.count(n) for n in comp.baseline.samples), default=0)
-        return now - comp.warmup_started >= self.settings.warmup and samples >= self.settings.warmup_min_samples
-
-    def _start(self, comp: Component, now: float) -> None:
-        result = comp.rule.model.compile(comp.baseline if comp.rule.model.needs_baseline else None)
         comp.dropped_observations = tuple(result.dropped)
         for name, why in result.dropped.items():
             log.warning("%s/%s: observation %r left out of the model: %s", comp.robot, comp.name, name, why)
-        comp.plugin = create(comp.rule.plugin, result.model, comp.rule.settings)
+        comp.plugin = plugin
         comp.last_step = now
+        return True
 
     def _step(self, comp: Component, evidence: dict[str, float] | None, now: float, seq: int | None) -> Estimate:
         assert comp.plugin is not None
@@ -172,15 +195,25 @@ class DiagnosisEngine:
             est = comp.plugin.step(evidence or None, dt)
             comp.last_plugin_estimate = est
             comp.error = ""
+            estimate = self._estimate(comp, now, seq)  # validates what the plug-in returned
         except Exception as exc:  # a failing plug-in is isolated: ERROR for this component only
             comp.counters.plugin_errors += 1
-            comp.error = f"plug-in {comp.rule.plugin} raised {type(exc).__name__}: {exc}"
+            comp.last_plugin_estimate = None
+            comp.error = f"plug-in {comp.rule.plugin} failed: {type(exc).__name__}: {exc}"[:500]
             if comp.counters.plugin_errors <= 3 or comp.counters.plugin_errors % 1000 == 0:
-                log.exception("%s/%s: %s", comp.robot, comp.name, comp.error)
-        return self._publish(comp, self._estimate(comp, now, seq))
+                log.error("%s/%s: %s", comp.robot, comp.name, comp.error)
+            estimate = self._estimate(comp, now, seq)
+        return self._publish(comp, estimate)
+
+    def stale_after(self, comp: Component) -> float:
+        """The configured limit, or three times the longest recent sampling interval (at least 15 s)."""
+        if self.settings.stale_after is not None:
+            return self.settings.stale_after
+        longest = max(comp.intervals, default=0.0)
+        return max(15.0, 3.0 * longest)
 
     def _is_stale(self, comp: Component, now: float) -> bool:
-        return comp.robot in self.agents_gone or now - comp.last_evidence > self.settings.stale_after
+        return comp.robot in self.agents_gone or now - comp.last_evidence > self.stale_after(comp)
 
     def _estimate(self, comp: Component, now: float, seq: int | None) -> Estimate:
         est = comp.last_plugin_estimate
@@ -207,7 +240,7 @@ class DiagnosisEngine:
         return Estimate(
             robot=comp.robot,
             component=comp.name,
-            t=now,
+            t=now + self.wall_offset,
             plugin=comp.rule.plugin,
             posterior=posterior,
             p_failure=min(1.0, max(0.0, p_failure)),
@@ -217,21 +250,37 @@ class DiagnosisEngine:
             stale=stale,
             obs_seq=seq,
             message=message,
-            evidence_t=comp.last_evidence or None,
+            evidence_t=(comp.last_evidence + self.wall_offset) if comp.last_evidence else None,
         )
 
     def _warmup_estimate(self, comp: Component, now: float, obs: Observation | None) -> Estimate:
-        left = self.settings.warmup - (now - comp.warmup_started) if comp.warmup_started is not None else self.settings.warmup
+        assert comp.warm is not None
+        left = comp.warm.left(now)
         stale = self._is_stale(comp, now)
+        if comp.error:
+            return Estimate(
+                robot=comp.robot,
+                component=comp.name,
+                t=now + self.wall_offset,
+                plugin=comp.rule.plugin,
+                posterior={},
+                p_failure=1.0,
+                detection="failure",
+                diagnosis="unknown",
+                level="ERROR",
+                stale=stale,
+                obs_seq=comp.last_seq,
+                message=comp.error,
+                evidence_t=(comp.last_evidence + self.wall_offset) if comp.last_evidence else None,
+            )
         if obs is not None and not obs.alive:
             message = "warming up: the process is not running"
         else:
-            n = max((comp.baseline.count(k) for k in comp.baseline.samples), default=0)
-            message = f"warming up: {n} samples, {max(0.0, left):.0f} s left"
+            message = f"warming up: {comp.warm.samples} samples, {left:.0f} s left"
         return Estimate(
             robot=comp.robot,
             component=comp.name,
-            t=now,
+            t=now + self.wall_offset,
             plugin=comp.rule.plugin,
             posterior={},
             p_failure=0.0,
@@ -241,7 +290,7 @@ class DiagnosisEngine:
             stale=stale,
             obs_seq=comp.last_seq,
             message=message,
-            evidence_t=comp.last_evidence or None,
+            evidence_t=(comp.last_evidence + self.wall_offset) if comp.last_evidence else None,
         )
 
     def _restamp(self, comp: Component, now: float) -> Estimate:
@@ -251,6 +300,7 @@ class DiagnosisEngine:
 
     def _publish(self, comp: Component, est: Estimate) -> Estimate:
         comp.estimate = est
+        comp.last_publish = est.t - self.wall_offset
         comp.history.append(est)
         return est
 
@@ -276,7 +326,7 @@ class DiagnosisEngine:
         message = f"never seen: {', '.join(missing)}" if missing else ""
         return RobotState(
             robot=robot,
-            t=now,
+            t=now + self.wall_offset,
             p_failure=result_p,
             level=level,
             detection="failure" if result_p >= 0.5 else "ok",
@@ -295,7 +345,7 @@ class DiagnosisEngine:
         else:
             p, level = 0.0, "STALE"
         return FleetState(
-            t=now,
+            t=now + self.wall_offset,
             p_failure=p,
             expected_failed=expected_failed(s.p_failure for s in states.values()),
             level=level if states else worst([]),
@@ -320,7 +370,7 @@ class DiagnosisEngine:
                 Hint(
                     robot=comp.robot,
                     component=comp.name,
-                    t=now,
+                    t=now + self.wall_offset,
                     interval=s.hint_interval,
                     ttl=s.hint_ttl,
                     reason=f"{est.level.lower()}: p_failure {est.p_failure:.2f}",

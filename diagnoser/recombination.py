@@ -124,8 +124,10 @@ class GateResult:
 def evaluate(gate: Gate, children: Mapping[str, ChildState]) -> GateResult:
     """P(failure) and level of ``gate`` given the state of its leaves.
 
-    A leaf with no state at all (configured but never seen) counts as
-    STALE with P(failure) 0.5: maximal ignorance, never silently OK.
+    A leaf with no state at all (configured but never seen) is STALE and
+    adds no failure probability: nothing is known about it, which its level
+    says; inventing a probability would let a typo in a structure fail a
+    robot. It is listed in ``missing``.
     """
     probs: list[float] = []
     levels: list[str] = []
@@ -135,7 +137,7 @@ def evaluate(gate: Gate, children: Mapping[str, ChildState]) -> GateResult:
             state = children.get(child)
             if state is None:
                 missing.append(child)
-                state = ChildState(0.5, "STALE")
+                state = ChildState(0.0, "STALE")
         else:
             sub = evaluate(child, children)
             missing.extend(sub.missing)

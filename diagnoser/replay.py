@@ -21,8 +21,11 @@ from typing import Any, Callable, Iterable, Iterator, Mapping
 
 from common.compiled import CompiledModel
 from common.errors import TraceError
-from common.model import Baseline, LoadedModel
+from common.model import LoadedModel, WarmUp
 from diagnoser.dbn import decide
+
+#: As the live diagnoser's default (``warmup_min_samples``).
+WARMUP_MIN_SAMPLES = 5
 from diagnoser.plugins import DiagnosisPlugin, create, plugin_class
 
 
@@ -154,17 +157,16 @@ def replay(
             f"model {loaded.source} has bins relative to a baseline ({', '.join(loaded.needs_baseline)}): "
             f"learning it from the first {warmup:g} s of the trace"
         )
-    baseline = Baseline()
-    t0: float | None = None
+    warm = WarmUp(warmup, WARMUP_MIN_SAMPLES)
+    baseline = warm.baseline
+    seen = False
     prior_model: CompiledModel | None = None
     for t, evidence in steps:
-        if t0 is None:
-            t0 = t
+        seen = True
         if method is None:
-            if t < t0 + warmup:
-                # as the live diagnoser: only a running process says what normal is
-                if evidence.get("alive", 1.0) != 0.0:
-                    baseline.add({k: v for k, v in evidence.items() if k != "alive"})
+            if not warm.done(t):
+                # the slice that completes the warm-up is the first one filtered
+                warm.add(evidence, evidence.get("alive", 1.0) != 0.0, t)
                 if prior_model is None:
                     # any compile gives the states and prior; bins are not used
                     prior_model = loaded.compile(None).model
@@ -185,5 +187,5 @@ def replay(
             "detection": est.detection,
             "diagnosis": est.diagnosis,
         }
-    if method is None and t0 is not None:
+    if method is None and seen:
         notify(f"the trace ended within the {warmup:g} s warm-up: no baseline, nothing diagnosed")

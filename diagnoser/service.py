@@ -51,12 +51,20 @@ class ServiceCounters:
 class DiagnoserService:
     """Runs the engine on an asyncio loop with a zenoh session it is given (and does not close)."""
 
-    def __init__(self, session: zenoh.Session, config: LoadedConfig, clock: Callable[[], float] = time.time):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        config: LoadedConfig,
+        clock: Callable[[], float] = time.monotonic,
+        wall: Callable[[], float] = time.time,
+    ):
         self.session = session
         self.config = config
         self.settings = config.settings
         self.engine = DiagnosisEngine(config)
-        self.clock = clock
+        self.clock = clock  # elapsed time and staleness: monotonic
+        self.wall = wall  # stamps of what is published
+        self.engine.wall_offset = wall() - clock()
         self.counters = ServiceCounters()
         self._queue: deque[tuple[str, Any, bytes]] = deque()
         self._queue_limit = self.settings.queue_size
@@ -122,6 +130,8 @@ class DiagnoserService:
     def _put(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
+            # declared once per key and kept: a local call, no network round trip;
+            # the number of keys is bounded by max_components
             pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
             self._publishers[key] = pub
         pub.put(payload)
@@ -183,7 +193,9 @@ class DiagnoserService:
             # a payload must not speak for another component than its key
             self.counters.mismatched_keys += 1
             return
-        self._emit_estimate(self.engine.observe(obs, now))
+        est = self.engine.observe(obs, now)
+        if est is not None:
+            self._emit_estimate(est)
 
     async def _drain(self) -> None:
         assert self._wake is not None and self._stop is not None
@@ -207,10 +219,24 @@ class DiagnoserService:
                 except Exception:  # recombination trouble must not stop the intake
                     log.exception("while publishing robot and fleet states")
 
+    def _log_counters(self) -> None:
+        c = self.counters
+        trouble = c.dropped_queue_full + c.decode_errors + c.bad_keys + c.mismatched_keys + self.engine.refused_components
+        comps = self.engine.components.values()
+        gaps = sum(x.counters.seq_gaps for x in comps)
+        errors = sum(x.counters.plugin_errors for x in comps)
+        (log.warning if trouble or errors else log.info)(
+            "%d components; received %d, dropped (queue full) %d, undecodable %d, bad keys %d, "
+            "key/payload mismatch %d, components refused %d, sequence gaps %d, plug-in errors %d, queries %d",
+            len(self.engine.components), c.received, c.dropped_queue_full, c.decode_errors, c.bad_keys,
+            c.mismatched_keys, self.engine.refused_components, gaps, errors, c.queries,
+        )
+
     async def _tick(self) -> None:
         assert self._stop is not None
         period = self.settings.slice
         next_at = time.monotonic()
+        next_report = next_at + 60.0
         while not self._stop.is_set():
             next_at += period
             try:
@@ -219,12 +245,17 @@ class DiagnoserService:
             except asyncio.TimeoutError:
                 pass
             now = self.clock()
+            # follow steps of the wall clock in the stamps only, never in elapsed time
+            self.engine.wall_offset = self.wall() - now
             try:
                 for est in self.engine.tick(now):
                     self._emit_estimate(est)
                 self._emit_states(now)
                 for hint in self.engine.hints(now):
                     self._put(keys.hint_key(hint.robot, hint.component), encode(hint))
+                if now >= next_report:
+                    next_report = now + 60.0
+                    self._log_counters()
             except Exception:
                 log.exception("during the periodic step")
 

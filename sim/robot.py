@@ -28,6 +28,7 @@ import argparse
 import json
 import logging
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -41,6 +42,7 @@ import zenoh
 
 from common import keys, transport
 from common.errors import ConfigError
+from common.process import death_signal_setter
 
 log = logging.getLogger("qbfd.sim")
 
@@ -132,6 +134,7 @@ class Robot:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.components = {c.name: Supervised(c, self.dir / f"{c.name}.log") for c in components}
         self.lock = threading.Lock()
+        self.commands: queue.Queue[tuple[str, str]] = queue.Queue()
         self._declared: list[Any] = []
 
     # -------------------------------------------------------------- processes
@@ -143,6 +146,9 @@ class Robot:
             stderr=subprocess.DEVNULL,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
+            # a component in its own group is out of reach of a killpg of the
+            # robot: the kernel kills it if the robot dies, however it dies
+            preexec_fn=death_signal_setter(signal.SIGKILL),
         )
         out.close()  # the child holds its own descriptor
 
@@ -191,12 +197,21 @@ class Robot:
 
     # --------------------------------------------------------------- commands
     def _on_inject(self, sample: zenoh.Sample) -> None:
+        """Runs on zenoh's thread: only queue the command; the main loop kills and spawns."""
         name = str(sample.key_expr).split("/")[2]
-        command = sample.payload.to_string().strip()
-        try:
-            self.command(name, command)
-        except ConfigError as exc:
-            log.warning("%s", exc)
+        self.commands.put((name, sample.payload.to_string().strip()))
+
+    def handle_commands(self) -> None:
+        """Carry out queued injections (on the main thread, which spawns every child)."""
+        while True:
+            try:
+                name, command = self.commands.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                self.command(name, command)
+            except ConfigError as exc:
+                log.warning("%s", exc)
 
     def command(self, name: str, command: str) -> None:
         if name not in self.components:
@@ -310,6 +325,7 @@ def run_robot(args: argparse.Namespace) -> int:
                     if wanted is not None:
                         robot.command(*wanted)
                     current = wanted
+            robot.handle_commands()
             robot.check_children()
             if int(elapsed * 5) % 5 == 0:
                 robot.publish_truth()

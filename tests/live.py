@@ -49,12 +49,15 @@ def client(endpoint: str) -> Iterator[Any]:
 
 
 @contextmanager
-def qbfd_process(*args: str, env: dict[str, str] | None = None) -> Iterator[subprocess.Popen]:
-    """``python -m common.cli ARGS`` as a subprocess in its own process group; stopped and reaped on exit."""
+def qbfd_process(*args: str, env: dict[str, str] | None = None, capture: bool = False) -> Iterator[subprocess.Popen]:
+    """``python -m common.cli ARGS`` as a subprocess in its own process group; stopped and reaped on exit.
+
+    Output is discarded unless ``capture`` (then read it: a full pipe blocks the child).
+    """
     proc = subprocess.Popen(
         [sys.executable, "-m", "common.cli", *args],
         cwd=ROOT,
-        stdout=subprocess.PIPE,
+        stdout=subprocess.PIPE if capture else subprocess.DEVNULL,
         stderr=subprocess.STDOUT,
         text=True,
         start_new_session=True,

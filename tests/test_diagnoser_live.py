@@ -120,8 +120,9 @@ def test_poison_messages_do_not_kill_it_and_a_gone_agent_turns_stale(live):
     assert "qbfd/r1/zzz/estimate" not in estimates(session, "qbfd/r1/*/estimate")
     assert proc.poll() is None
     r1.token.undeclare()
-    wait_for(
-        lambda: estimates(session, "qbfd/r1/a/estimate")["qbfd/r1/a/estimate"].level == "STALE",
+    gone = wait_for(
+        lambda: (e := estimates(session, "qbfd/r1/a/estimate")["qbfd/r1/a/estimate"]).level == "STALE" and e,
         5,
         "STALE after the agent's token went",
     )
+    assert gone.message == "agent gone"  # the liveliness token, not the stale-after timeout

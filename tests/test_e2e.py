@@ -170,12 +170,17 @@ def test_agent_watches_a_process_it_did_not_start_by_name(system, tmp_path):
 
 
 def test_killed_agent_turns_its_components_stale(system):
-    """SIGKILL of the agent: its liveliness token goes and every component of its robot reads STALE."""
+    """SIGKILL of the agent: its liveliness token goes and every component of its robot reads STALE.
+
+    It kills the module's agent, so it comes last in this file.
+    """
     _, session, _, procs = system
     agent = procs["agent"]
     os.killpg(agent.pid, signal.SIGKILL)
     agent.wait()
     wait_for(lambda: all((e := estimate(session, "r1", c)) and e.level == "STALE" for c in COMPONENTS), 10,
              "every r1 component STALE", interval=0.2)
+    # the liveliness token said so, not the stale-after timeout
+    assert all(estimate(session, "r1", c).message == "agent gone" for c in COMPONENTS)
     state = [m for _, m in query(session, "qbfd/r1/state") if isinstance(m, RobotState)][0]
     assert state.level == "STALE" and sorted(state.stale) == sorted(COMPONENTS)

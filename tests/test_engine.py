@@ -182,3 +182,76 @@ def test_bad_config_names_file_and_field(tmp_path):
     cfg.write_text('[[components]]\nmatch = "*"\nplugin = "mmae"\nsettings = { phi = 3.0 }\n')
     with pytest.raises(ConfigError, match="phi"):
         load_config(cfg)
+
+
+def test_a_restarted_agent_is_recognised_even_if_its_first_samples_are_lost(engine):
+    """A lower sequence number with a later source time is a new agent run, used at once; an old sample is not."""
+    t, seq = warmed(engine)
+    comp = engine.components[("r1", "planner")]
+    est = engine.observe(obs(3, t, **DEADLOCK), t)  # seq 0..2 of the new run were lost
+    assert est is not None and comp.counters.agent_restarts == 1
+    assert engine.observe(obs(2, t - 5.0, **NORMAL), t) is None  # a late duplicate of the old run
+    assert comp.counters.out_of_order == 1
+
+
+def test_a_plugin_returning_an_invalid_estimate_is_error_not_frozen(engine, monkeypatch):
+    """A posterior that does not sum to 1 makes the component ERROR with the reason, instead of raising."""
+    from diagnoser.plugins import PluginEstimate
+
+    t, seq = warmed(engine)
+    comp = engine.components[("r1", "planner")]
+    monkeypatch.setattr(
+        comp.plugin, "step", lambda e, dt: PluginEstimate({"ok": 0.5, "deadlock": 0.2}, 0.5, "failure", "ok")
+    )
+    est = engine.observe(obs(seq, t, **NORMAL), t)
+    assert est.level == "ERROR" and "sum" in est.message
+    assert engine.tick(t + 2.0)[0].level == "ERROR"
+
+
+def test_a_model_that_does_not_compile_is_error_not_warm_up_forever(tmp_path):
+    """When the learned baseline makes the model invalid, the component reads ERROR with the model named."""
+    model = tmp_path / "m.toml"
+    model.write_text(
+        """
+[model]
+name = "m"
+[observations.cpu]
+levels = ["low", "normal", "high"]
+relative = true
+edges = [0.5, 2.0]
+max_edges = [1.0, 2.0]
+[normal]
+cpu = "learned"
+[root_causes.hot]
+occurrence = 0.01
+mttr = 10.0
+effects = { cpu = "increased" }
+"""
+    )
+    cfg = tmp_path / "d.toml"
+    cfg.write_text(f'[diagnoser]\nwarmup = 2.0\n[[components]]\nmatch = "*"\nmodel = "{model}"\n')
+    engine = DiagnosisEngine(load_config(cfg))
+    t = 1000.0
+    for i in range(6):  # edges clipped to [1, 2]: warm-up at 100 puts the learned normal level at the top
+        est = engine.observe(obs(i, t, cpu=100.0), t)
+        t += 1.0
+    assert est.level == "ERROR" and "m.toml" in est.message and est.detection == "failure"
+
+
+def test_components_beyond_the_limit_are_refused_and_counted():
+    """Memory stays bounded: past max_components new names are dropped and counted."""
+    engine = DiagnosisEngine(load_config(overrides={"warmup": 1.0, "max_components": 2}))
+    assert engine.observe(obs(0, 1.0, component="a", **NORMAL), 1.0) is not None
+    assert engine.observe(obs(0, 1.0, component="b", **NORMAL), 1.0) is not None
+    assert engine.observe(obs(0, 1.0, component="c", **NORMAL), 1.0) is None
+    assert engine.refused_components == 1 and len(engine.components) == 2
+
+
+def test_default_staleness_follows_the_agents_longest_interval():
+    """Without --stale-after, a component sampled every 10 s goes STALE after 30 s of silence, not 15."""
+    engine = DiagnosisEngine(load_config(overrides={"warmup": 0.0}))
+    o = Observation(robot="r1", component="slow", seq=0, t=0.0, interval=10.0, alive=True, metrics=NORMAL)
+    engine.observe(o, 100.0)
+    comp = engine.components[("r1", "slow")]
+    assert engine.stale_after(comp) == 30.0
+    assert not engine._is_stale(comp, 125.0) and engine._is_stale(comp, 131.0)

@@ -198,8 +198,15 @@ def test_quick_eval_writes_results_and_figures(tmp_path):
         assert (out / f"fig3_{m}.png").stat().st_size > 10_000
     assert (out / "fig5_border_lines.png").exists() and (out / "fig6_state_duration.png").exists()
     summary = results["summary"]
-    # undisturbed, every method is far better than guessing; stronger disturbance never helps QBFD on average
+    # the paper's figures as floors (issue "reproduce the paper's evaluation"): disturbance-free
+    # QBFD diagnosis at least 96 %, at 15 minute states at least 99 %
+    assert summary["qbfd"]["disturbance_free_diagnosis"] >= 0.96
+    assert results["durations"]["900"]["qbfd"]["diagnosis"] >= 0.99
     for m in methods:
-        assert summary[m]["disturbance_free_diagnosis"] > 0.8
+        assert summary[m]["disturbance_free_diagnosis"] > 0.9
+    # the improved variant keeps 90 % on at least 1.25 times as many cells, and more than both references
+    share = {m: summary[m]["share_cells_diagnosis_ge_90"] for m in methods}
+    assert share["qbfd_soft"] >= 1.25 * share["qbfd"]
+    assert share["qbfd_soft"] > max(share["fault_signature"], share["mmae"])
     qbfd = np.array(results["grid"]["qbfd"]["diagnosis"])
-    assert qbfd[:, 0].mean() >= qbfd[:, -1].mean()
+    assert qbfd[:, 0].mean() >= qbfd[:, -1].mean()  # more variance never helps on average

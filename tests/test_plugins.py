@@ -125,3 +125,37 @@ def test_third_party_plugin_is_found_through_the_entry_point_group(tmp_path, mon
     est = create("always_stuck", MODEL).step({"rate": 10.0}, 1.0)
     assert est.diagnosis == "stuck" and est.detection == "failure"
     sys.modules.pop("qbfd_thirdparty", None)
+
+
+def test_short_steps_add_up_without_fractional_powers():
+    """A transition with a negative eigenvalue cannot take T^0.5: four half-slice steps then equal two whole ones."""
+    swap = CompiledModel.from_dict(
+        {
+            "format": "qbfd-compiled/1",
+            "states": ["ok", "f"],
+            "prior": [1.0, 0.0],
+            "transition": [[0.2, 0.8], [0.7, 0.3]],  # eigenvalues 1 and -0.5
+            "observations": [{"name": "x", "edges": [0.0], "cpt": [[0.5, 0.5], [0.5, 0.5]]}],
+        }
+    )
+    assert not TransitionPower(swap.transition).fractional
+    a, b = create("qbfd", swap), create("qbfd", swap)
+    for _ in range(4):
+        a.step(None, 0.5)
+    b.step(None, 2.0)
+    np.testing.assert_allclose(a.filter.belief, b.filter.belief, atol=1e-12)
+    np.testing.assert_allclose(b.filter.belief, [1.0, 0.0] @ np.linalg.matrix_power(swap.transition, 2), atol=1e-12)
+
+
+def test_batched_filter_with_elapsed_times_matches_single_filters():
+    """Rows stepped by different elapsed times in one batch equal single filters stepped by the same times."""
+    from diagnoser.dbn import BatchedQbfdFilter, QbfdFilter
+
+    batch = BatchedQbfdFilter(MODEL, 3)
+    singles = [QbfdFilter(MODEL) for _ in range(3)]
+    slices = np.array([0.3, 1.0, 2.5])
+    values = np.array([[10.0], [0.0], [np.nan]])
+    batch.step(batch.bins(values), None, slices)
+    for f, x, v in zip(singles, slices, values[:, 0]):
+        f.step(None if np.isnan(v) else {"rate": v}, x)
+    np.testing.assert_allclose(batch.belief, np.array([f.belief for f in singles]), atol=1e-12)

@@ -88,7 +88,7 @@ def test_levels_roll_up_worst_first_and_stale_never_reads_ok():
     r = evaluate(gate, {"a": ChildState(0.01, "OK"), "b": ChildState(0.02, "STALE")})
     assert r.level == "STALE" and r.p_failure < 0.5
     r = evaluate(gate, {"a": ChildState(0.01, "OK")})
-    assert r.level in ("STALE", "ERROR") and r.missing == ("b",)
+    assert r.level == "STALE" and r.missing == ("b",) and r.p_failure == pytest.approx(0.01)
 
 
 def test_invalid_structures_are_refused_at_load():

@@ -204,6 +204,7 @@ class MmaePlugin(DiagnosisPlugin):
         self._q_stat = self.process_share * var  # stationary P of the hidden level
         self._r = (1.0 - self.process_share) * var
         self._power = TransitionPower(model.transition)
+        self._carry = 0.0  # slices of the mixing not yet applied (only without fractional powers)
         self.reset()
 
     def reset(self) -> None:
@@ -217,7 +218,8 @@ class MmaePlugin(DiagnosisPlugin):
         """Advance hypothesis probabilities and every filter by ``slices`` time slices."""
         n = min(float(slices), MAX_SLICES)
         if n > 0:
-            self.prob = floor_probabilities(self.prob @ self._power.matrix(n), self.floor)
+            moved, self._carry = self._power.advance(self.prob, n, self._carry)
+            self.prob = floor_probabilities(moved, self.floor)
             a = self.phi**n
             self.x = self.mu + a * (self.x - self.mu)
             self.P = a * a * self.P + (1.0 - a * a) * self._q_stat
