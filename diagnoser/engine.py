@@ -254,39 +254,28 @@ class DiagnosisEngine:
         )
 
     def _warmup_estimate(self, comp: Component, now: float, obs: Observation | None) -> Estimate:
+        """Before the plug-in exists: WARN while warming up, ERROR if the model could not be used."""
         assert comp.warm is not None
-        left = comp.warm.left(now)
         stale = self._is_stale(comp, now)
         if comp.error:
-            return Estimate(
-                robot=comp.robot,
-                component=comp.name,
-                t=now + self.wall_offset,
-                plugin=comp.rule.plugin,
-                posterior={},
-                p_failure=1.0,
-                detection="failure",
-                diagnosis="unknown",
-                level="ERROR",
-                stale=stale,
-                obs_seq=comp.last_seq,
-                message=comp.error,
-                evidence_t=(comp.last_evidence + self.wall_offset) if comp.last_evidence else None,
-            )
-        if obs is not None and not obs.alive:
-            message = "warming up: the process is not running"
+            # nothing to diagnose with: raise the alarm rather than read as healthy
+            p_failure, detection, diagnosis, level, message = 1.0, "failure", "unknown", "ERROR", comp.error
         else:
-            message = f"warming up: {comp.warm.samples} samples, {left:.0f} s left"
+            p_failure, detection, diagnosis, level = 0.0, "ok", "ok", "STALE" if stale else "WARN"
+            if obs is not None and not obs.alive:
+                message = "warming up: the process is not running"
+            else:
+                message = f"warming up: {comp.warm.samples} samples, {comp.warm.left(now):.0f} s left"
         return Estimate(
             robot=comp.robot,
             component=comp.name,
             t=now + self.wall_offset,
             plugin=comp.rule.plugin,
             posterior={},
-            p_failure=0.0,
-            detection="ok",
-            diagnosis="ok",
-            level="STALE" if stale else "WARN",
+            p_failure=p_failure,
+            detection=detection,
+            diagnosis=diagnosis,
+            level=level,
             stale=stale,
             obs_seq=comp.last_seq,
             message=message,
