@@ -24,7 +24,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})",
     )
-    parser.add_argument("--config", metavar="FILE.json5", default=None, help="zenoh router configuration file")
+    parser.add_argument(
+        "--config", "--zenoh-config", dest="config", metavar="FILE.json5", default=None,
+        help="zenoh router configuration file (e.g. deploy/zenoh/router.json5)",
+    )
     parser.add_argument("--connect", metavar="ENDPOINT", action="append", default=None, help="other routers to peer with")
 
 

@@ -47,3 +47,13 @@ def test_bad_files_and_endpoints_are_config_errors(tmp_path):
         make_config(config_file=bad)
     with pytest.raises(ConfigError, match="endpoint"):
         make_config(connect=["not an endpoint"])
+
+
+def test_the_deployment_router_config_is_valid_and_scouting_free():
+    """deploy/zenoh/router.json5 parses, is a router config, and keeps multicast scouting off."""
+    from tests.live import ROOT
+
+    config = make_config("router", connect=[], listen=["tcp/127.0.0.1:7447"], config_file=ROOT / "deploy/zenoh/router.json5")
+    assert json.loads(config.get_json("mode")) == "router"
+    assert scouting(config) is False
+    assert json.loads(config.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
