@@ -8,7 +8,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test demo clean
+.PHONY: install test demo bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,11 @@ test: $(STAMP)
 # the live view on loopback; prints live correctness and detection latency
 demo: $(STAMP)
 	$(PY) -m common.cli sim demo --duration $(DURATION)
+
+# speed, as ratios against a baseline measured side by side in the same run
+bench: $(STAMP)
+	$(PY) -m bench.diagnoser
+	$(PY) -m agent.bench
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build *.egg-info
