@@ -64,7 +64,6 @@ class Component:
     estimate: Estimate | None = None
     last_plugin_estimate: PluginEstimate | None = None
     error: str = ""
-    history: deque = field(default_factory=lambda: deque(maxlen=300))
     counters: ComponentCounters = field(default_factory=ComponentCounters)
     last_hint: float = -1e18
     last_publish: float = -1e18
@@ -161,7 +160,6 @@ class DiagnosisEngine:
             rule = self.config.rule_for(robot, name)
             comp = Component(robot, name, rule, first_seen=now)
             comp.warm = WarmUp(self.settings.warmup, self.settings.warmup_min_samples)
-            comp.history = deque(maxlen=self.settings.history)
             self.components[key] = comp
             log.info("new component %s/%s: model %s, plug-in %s", robot, name, rule.model.source, rule.plugin)
             if not rule.model.needs_baseline:
@@ -290,7 +288,6 @@ class DiagnosisEngine:
     def _publish(self, comp: Component, est: Estimate) -> Estimate:
         comp.estimate = est
         comp.last_publish = est.t - self.wall_offset
-        comp.history.append(est)
         return est
 
     # ------------------------------------------------------ recombination
