@@ -14,6 +14,7 @@ import sys
 from typing import Sequence
 
 from common.errors import QbfdError
+from common.process import die_with_parent_from_env
 
 EXIT_OK = 0
 EXIT_FAILURE = 1  # the job ran and found a problem (e.g. tests of a model)
@@ -209,6 +210,7 @@ SERVICES = [
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    die_with_parent_from_env()
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(command if command in {name for name, _, _ in SERVICES} else "")

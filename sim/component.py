@@ -95,6 +95,8 @@ from dataclasses import dataclass
 
 import zenoh
 
+from common.process import die_with_parent_from_env
+
 __all__ = [
     "FAILURE_KINDS",
     "FAILURE_SIGNALS",
@@ -451,6 +453,7 @@ def parse_args(argv: Sequence[str] | None = None) -> ComponentConfig:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run a component until SIGTERM or SIGINT; return the exit status."""
+    die_with_parent_from_env()  # a supervising robot may ask its components to die with it
     config = parse_args(argv)
     # A crash is part of the experiment: it must not leave core files behind.
     resource.setrlimit(resource.RLIMIT_CORE, (0, resource.getrlimit(resource.RLIMIT_CORE)[1]))

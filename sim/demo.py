@@ -35,7 +35,7 @@ from common import keys
 from common.client import render
 from common.schema import Estimate, FleetState, RobotState, decode
 from common.errors import DecodeError
-from common.process import death_signal_setter
+from common.process import child_env
 from common.transport import free_tcp_port, open_session
 from sim.robot import DEFAULT_COMPONENTS, watch_selector
 
@@ -152,7 +152,7 @@ class Children:
             stdin=subprocess.DEVNULL,
             start_new_session=True,
             # if the demo itself is killed, the kernel stops its children too
-            preexec_fn=death_signal_setter(signal.SIGTERM),
+            env=child_env(signal.SIGTERM),
         )
         out.close()
         self.procs.append((name, proc))

@@ -42,7 +42,7 @@ import zenoh
 
 from common import keys, transport
 from common.errors import ConfigError
-from common.process import death_signal_setter
+from common.process import child_env
 
 log = logging.getLogger("qbfd.sim")
 
@@ -148,7 +148,7 @@ class Robot:
             start_new_session=True,
             # a component in its own group is out of reach of a killpg of the
             # robot: the kernel kills it if the robot dies, however it dies
-            preexec_fn=death_signal_setter(signal.SIGKILL),
+            env=child_env(signal.SIGKILL),
         )
         out.close()  # the child holds its own descriptor
 
@@ -308,7 +308,7 @@ def run_robot(args: argparse.Namespace) -> int:
         if args.schedule
         else None
     )
-    started = time.monotonic()
+    started = last_truth = time.monotonic()
     current: tuple[str, str] | None = None
     try:
         robot.start()
@@ -327,7 +327,8 @@ def run_robot(args: argparse.Namespace) -> int:
                     current = wanted
             robot.handle_commands()
             robot.check_children()
-            if int(elapsed * 5) % 5 == 0:
+            if time.monotonic() - last_truth >= 1.0:
+                last_truth = time.monotonic()
                 robot.publish_truth()
     finally:
         robot.stop()
