@@ -20,6 +20,9 @@ __all__ = ["add_arguments", "build_parser", "main", "run"]
 
 EXIT_OK = 0
 EXIT_USAGE = 2
+# At exit, how long the agent's stdout/stderr may take to accept what is
+# queued for them; a stream nobody reads must not hold the exit up.
+_FLUSH_TIMEOUT = 1.0
 
 log = logging.getLogger("qbfd.agent")
 
@@ -101,11 +104,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _configure_logging(args: argparse.Namespace) -> None:
+    from agent.console import LogStream, agent_output
+
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logger = logging.getLogger("qbfd.agent")
     logger.setLevel(level)
     if not logger.handlers:
-        handler = logging.StreamHandler(sys.stderr)
+        # through the same never-blocking output as the children's stderr:
+        # a stalled stderr must not stop the loop on a log message either
+        # (its thread waits until the children are spawned, see run)
+        output = agent_output(sys.stderr, started=False)
+        handler = logging.StreamHandler(LogStream(output) if output is not None else sys.stderr)
         handler.setFormatter(logging.Formatter("qbfd agent: %(levelname)s: %(message)s"))
         logger.addHandler(handler)
         logger.propagate = False
@@ -115,10 +124,12 @@ def run(args: argparse.Namespace) -> int:
     """Run the agent described by ``args`` until SIGINT/SIGTERM; the exit status."""
     # imported here so that `qbfd --help` does not pay for zenoh start-up
     from agent.config import load_config
+    from agent.console import agent_output, flush_agent_outputs, start_agent_outputs
     from agent.service import Agent, StopSignal, stop_children
     from agent.supervisor import spawn
 
     _configure_logging(args)
+    agent_output(sys.stdout, started=False)  # for the children's stdout, once they are spawned
     stop = StopSignal()
     stop.install()
     children = {}
@@ -140,8 +151,12 @@ def run(args: argparse.Namespace) -> int:
                 argv = spec.argv
                 if argv is not None:
                     children[name] = spawn(name, argv)
+            # the writers of the agent's stdout/stderr are threads: started only
+            # now, as the children's pre-exec hook needs a single-threaded fork
+            start_agent_outputs()
             session = transport.open_session("client", connect=args.connect, config_file=args.zenoh_config)
         except QbfdError as exc:
+            flush_agent_outputs(_FLUSH_TIMEOUT)  # what was logged before it comes first
             print(f"qbfd agent: error: {exc}", file=sys.stderr, flush=True)
             return EXIT_USAGE
         with session:  # closing the session explicitly: an open one can hang the interpreter at exit
@@ -156,6 +171,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         stop_children(children, config.grace_period if children else 0.0, stop)
         stop.close()
+        flush_agent_outputs(_FLUSH_TIMEOUT)
 
 
 def main(argv: list[str] | None = None) -> int:

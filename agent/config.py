@@ -131,6 +131,9 @@ class ComponentConfig(BaseModel):
             argv = value
         if not argv or not argv[0]:
             raise PydanticCustomError("command", "empty command", {})
+        if any("\0" in arg for arg in argv):
+            # no argument of a program can hold one (exec takes C strings)
+            raise PydanticCustomError("command", "command contains a NUL byte: {value}", {"value": _show(value)})
         return value
 
     @field_validator("log")
@@ -138,6 +141,9 @@ class ComponentConfig(BaseModel):
     def _log_path(cls, value: str | None) -> str | None:
         if value is not None and not value:
             raise PydanticCustomError("path", "empty path", {})
+        if value is not None and "\0" in value:
+            # no file name can hold one; caught here, not as a ValueError at every open
+            raise PydanticCustomError("path", "path contains a NUL byte: {value}", {"value": _show(value)})
         return value
 
     @model_validator(mode="after")

@@ -57,6 +57,8 @@ class ProcStat:
     comm: str
     state: str
     ppid: int
+    #: process group id
+    pgrp: int
     minflt: int
     majflt: int
     #: utime + stime of every thread, in clock ticks
@@ -98,6 +100,7 @@ def parse_stat(data: bytes) -> ProcStat:
         comm=comm.decode("utf-8", "replace"),
         state=fields[0].decode("ascii", "replace"),
         ppid=int(fields[1]),
+        pgrp=int(fields[2]),
         minflt=int(fields[7]),
         majflt=int(fields[9]),
         cpu_ticks=int(fields[11]) + int(fields[12]),
@@ -214,13 +217,23 @@ class ProcessFiles:
     read never silently describes another process. :class:`ProcessGone` is
     raised then; the optional files (io, fd) raise ``PermissionError`` when
     the process belongs to another user, and the caller leaves them out.
+
+    If the files cannot all be opened (the process exits between two opens,
+    or a hardened procfs denies one), those already open are closed before
+    the error is raised: a watch retries every sample, and must not leak a
+    descriptor each time.
     """
 
     def __init__(self, procfs: Procfs, pid: int) -> None:
         self.pid = pid
         self._procfs = procfs
         self._stat_fd = self._open("stat")
-        self._statm_fd = self._open("statm")
+        try:
+            self._statm_fd = self._open("statm")
+        except BaseException:
+            os.close(self._stat_fd)
+            self._stat_fd = -1
+            raise
         self._io_fd: int | None = None
         self._io_denied = False
         self._fd_dir = procfs.path(pid, "fd")

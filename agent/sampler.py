@@ -18,10 +18,16 @@ was found during the interval, it started either during the interval (a
 restart: its counters started at zero, so the rates are exact) or before (a
 process the selector did not match before, e.g. the next-oldest of a pool):
 then the rates are left out of this one sample rather than guessed.
+
+``alive`` is false only when no process is the component. A process that
+is there but cannot be read this time (EIO, or EACCES under a hardened
+procfs) raises :class:`Unreadable`: that sample has no evidence at all,
+and must not read as a crash of a process that is still running.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,7 +35,7 @@ from dataclasses import dataclass
 from agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, ProcStat
 from agent.selector import Resolution
 
-__all__ = ["PROCESS_METRICS", "ProcessWatch", "Reading", "rates"]
+__all__ = ["PROCESS_METRICS", "ProcessWatch", "Reading", "Unreadable", "rates"]
 
 log = logging.getLogger("qbfd.agent")
 
@@ -42,6 +48,10 @@ PROCESS_METRICS = (
     "read_bytes_rate",
     "write_bytes_rate",
 )
+
+
+class Unreadable(Exception):
+    """The component's process exists but could not be read: no sample now, alive or not is unknown."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,18 +101,7 @@ def rates(previous: Reading | None, current: Reading, clock_ticks: int = CLOCK_T
 
 def _zero_reading(at: float, stat: ProcStat, fds: int | None, io_known: bool) -> Reading:
     """The counters of a process at its start: every cumulative counter is 0."""
-    zero = stat.__class__(
-        pid=stat.pid,
-        comm=stat.comm,
-        state=stat.state,
-        ppid=stat.ppid,
-        minflt=0,
-        majflt=0,
-        cpu_ticks=0,
-        threads=0,
-        start_ticks=stat.start_ticks,
-        rss_pages=0,
-    )
+    zero = dataclasses.replace(stat, minflt=0, majflt=0, cpu_ticks=0, threads=0, rss_pages=0)
     return Reading(at, zero, 0, fds, 0 if io_known else None, 0 if io_known else None)
 
 
@@ -124,6 +123,8 @@ class ProcessWatch:
         self._find = find
         self._procfs = procfs
         self._files: ProcessFiles | None = None
+        # start time of the watched process, to tell it from a successor under its pid
+        self._start_ticks: int | None = None
         self._previous: Reading | None = None
         # the monotonic time of the previous sample, what "during the
         # interval" means for a newly found process
@@ -153,7 +154,11 @@ class ProcessWatch:
             self._files = self._procfs.open_process(oldest.pid)
         except ProcessGone:
             return False
+        except OSError as exc:
+            # it is there (it was just resolved), but its files cannot be opened
+            raise Unreadable(f"pid {oldest.pid} cannot be read ({exc.strerror or exc})") from None
         self.pid = oldest.pid
+        self._start_ticks = oldest.start_ticks
         log.info("component %s: watching pid %d (%s)", self.component, oldest.pid, oldest.comm)
         self._previous = None
         if self._last_sample is not None and self._started_since(oldest, now - self._last_sample):
@@ -178,7 +183,19 @@ class ProcessWatch:
             log.log(level, "component %s: pid %s %s", self.component, self.pid, why)
         self._files = None
         self._previous = None
+        self._start_ticks = None
         self.pid = None
+
+    def _still_running(self) -> bool:
+        """After an unexpected read error: is the watched process still the one under its pid?"""
+        assert self.pid is not None
+        try:
+            stat = self._procfs.stat(self.pid)
+        except ProcessGone:
+            return False
+        except (OSError, ValueError):
+            return True  # the pid is there, unreadable too
+        return not stat.dead and stat.start_ticks == self._start_ticks
 
     def _read(self, now: float) -> Reading:
         assert self._files is not None
@@ -193,12 +210,19 @@ class ProcessWatch:
     def sample(self, now: float) -> tuple[bool, dict[str, float]]:
         """Whether the component's process is alive at ``now`` (monotonic s), and its metrics.
 
-        A dead component has no metrics: missing evidence, not zero.
+        A dead component has no metrics: missing evidence, not zero. Raises
+        :class:`Unreadable` when the process is there but cannot be read:
+        then no sample was taken, and the next one covers this interval too.
         """
         try:
-            return self._sample(now)
-        finally:
+            result = self._sample(now)
+        except Unreadable:
+            raise
+        except BaseException:
             self._last_sample = now
+            raise
+        self._last_sample = now
+        return result
 
     def _sample(self, now: float) -> tuple[bool, dict[str, float]]:
         for attempt in range(2):
@@ -212,8 +236,12 @@ class ProcessWatch:
                 self._detach("exited")
                 continue
             except OSError as exc:
-                self._detach(f"cannot be read ({exc.strerror or exc}); looking again", logging.WARNING)
-                return False, {}
+                if not self._still_running():
+                    self._detach("exited")
+                    continue
+                # kept open, with the previous reading: the next sample's
+                # rates then span the skipped one too
+                raise Unreadable(f"pid {self.pid} cannot be read ({exc.strerror or exc})") from None
             metrics = rates(self._previous, reading)
             self._previous = reading
             return True, metrics

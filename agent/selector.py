@@ -21,6 +21,7 @@ import os
 import re
 from collections.abc import Collection
 from dataclasses import dataclass, field
+from stat import S_ISREG
 
 from agent.procfs import ProcessGone, Procfs, ProcStat
 
@@ -52,6 +53,8 @@ class Selector:
             if not value.isdigit() or int(value) <= 0:
                 raise ValueError(f"invalid selector {text!r}: pid must be a positive integer")
             return cls(kind, str(int(value)))
+        if kind == "pidfile" and "\0" in value:
+            raise ValueError(f"invalid selector {text!r}: the pidfile path contains a NUL byte")
         if kind == "cmd":
             try:
                 pattern = re.compile(value)
@@ -101,13 +104,27 @@ def _name_matches(procfs: Procfs, pid: int, name: str) -> bool:
 
 
 def _read_pidfile(path: str) -> tuple[int | None, str | None]:
+    """The pid in the file at ``path``, or why there is none.
+
+    Opened without blocking and read only if it is a regular file: a FIFO
+    at the path would otherwise hold the agent's loop until a writer came.
+    """
     try:
-        with open(path, "rb") as handle:
-            text = handle.read(64).strip()
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except FileNotFoundError:
         return None, f"pidfile {path} does not exist"
     except OSError as exc:
-        return None, f"pidfile {path} cannot be read: {exc.strerror}"
+        return None, f"pidfile {path} cannot be read: {exc.strerror or exc}"
+    except ValueError as exc:  # a NUL byte in the path
+        return None, f"pidfile {path!r} cannot be read: {exc}"
+    try:
+        if not S_ISREG(os.fstat(fd).st_mode):
+            return None, f"pidfile {path} is not a regular file"
+        text = os.read(fd, 64).strip()
+    except OSError as exc:
+        return None, f"pidfile {path} cannot be read: {exc.strerror or exc}"
+    finally:
+        os.close(fd)
     if not text.isdigit() or int(text) <= 0:
         return None, f"pidfile {path} holds {text[:20]!r}, not a pid"
     return int(text), None

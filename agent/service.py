@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import os
 import selectors
 import signal
 import socket
@@ -34,7 +33,7 @@ from agent.console import LogFollower, PipeRelay
 from agent.counters import EventCounter, RateReader
 from agent.procfs import ProcessGone, Procfs
 from agent.rate import RatePolicy, SamplingRate
-from agent.sampler import ProcessWatch
+from agent.sampler import ProcessWatch, Unreadable
 from agent.selector import Resolution, Selector, own_lineage, resolve
 from agent.supervisor import Child
 from common.errors import DecodeError
@@ -115,6 +114,8 @@ class MonitoredComponent:
     bad_hints: EventCounter = field(default_factory=EventCounter)
     seq: int = 0
     errors: int = 0
+    #: samples not taken because the process was there but could not be read
+    skipped: int = 0
     last_sample: float = 0.0
     next_due: float = 0.0
     publisher: zenoh.Publisher | None = None
@@ -137,8 +138,9 @@ def _finder(selector: Selector, procfs: Procfs, exclude: frozenset[int]) -> Call
 
 def _child_finder(child: Child, procfs: Procfs) -> Callable[[], Resolution]:
     def find() -> Resolution:
-        # a supervised child is known by its pid, but only while it has not
-        # been reaped: after that, the pid may name someone else
+        # a supervised child is known by its pid, but only until it exits:
+        # its zombie is kept until shutdown (so the pid is not reused), yet
+        # it is no longer the component running
         if child.poll() is not None:
             return Resolution(())
         try:
@@ -325,6 +327,9 @@ class Agent:
             try:
                 component.last_sample = now
                 self._observe(component, now)
+            except Unreadable as exc:
+                component.skipped += 1
+                log.warning("component %s: first sample skipped: %s", component.name, exc)
             except Exception:  # isolation: one component must not stop the others
                 component.errors += 1
                 log.exception("component %s: first sample failed", component.name)
@@ -348,6 +353,17 @@ class Agent:
             assert component.publisher is not None
             component.publisher.put(encode(observation))
             component.seq += 1
+        except Unreadable as exc:
+            # nothing is published: alive=False would read as a crash of a
+            # process that is still running. last_sample stays, so that the
+            # next observation's interval and rates cover this one too.
+            component.skipped += 1
+            if _worth_logging(component.skipped):
+                log.warning(
+                    "component %s: sample skipped (%d so far): %s", component.name, component.skipped, exc
+                )
+            component.next_due = now + component.rate.next_interval(now)
+            return
         except Exception:  # isolation: one component must not stop the others
             component.errors += 1
             if _worth_logging(component.errors):
@@ -390,10 +406,10 @@ class Agent:
             component.watch.close()
             if component.log_file is not None:
                 component.log_file.close()
-            if component.bad_hints.count or component.errors:
+            if component.bad_hints.count or component.errors or component.skipped:
                 log.info(
-                    "component %s: %d observations, %d sampling errors, %d bad hints",
-                    component.name, component.seq, component.errors, component.bad_hints.count,
+                    "component %s: %d observations, %d sampling errors, %d samples skipped (unreadable), %d bad hints",
+                    component.name, component.seq, component.errors, component.skipped, component.bad_hints.count,
                 )
         if self._token is not None:
             try:
@@ -409,16 +425,24 @@ class Agent:
 
 
 def stop_children(
-    children: dict[str, Child] | list[Child], grace: float, stop: StopSignal | None = None, poll: float = 0.05
+    children: dict[str, Child] | list[Child],
+    grace: float,
+    stop: StopSignal | None = None,
+    poll: float = 0.05,
+    procfs: Procfs | None = None,
 ) -> None:
-    """Stop supervised children: SIGTERM to each group, SIGKILL after ``grace`` s.
+    """Stop supervised children: SIGTERM to each group, SIGKILL after ``grace`` s, then reap them.
 
     Their output is relayed until they are gone. A further stop request
-    (a second Ctrl-C) cuts the grace period short.
+    (a second Ctrl-C) cuts the grace period short. A child that exited
+    earlier is still unreaped (see :mod:`agent.supervisor`), so its group
+    number cannot have been reused: what it spawned is stopped too. A child
+    already reaped is never signalled.
     """
     children = list(children.values()) if isinstance(children, dict) else list(children)
     if not children:
         return
+    procfs = procfs or Procfs()
     signals_before = stop.count if stop is not None else 0
     with selectors.DefaultSelector() as selector:
         for child in children:
@@ -429,11 +453,11 @@ def stop_children(
             child.stopping = True
             if child.poll() is None:
                 log.info("component %s: stopping pid %d (SIGTERM)", child.component, child.pid)
-            child.signal_group(signal.SIGTERM)
+            if child.group_alive(procfs):  # a group outlives its leader if the child spawned processes of its own
+                child.signal_group(signal.SIGTERM)
         deadline = time.monotonic() + grace
         while True:
-            # a group outlives its leader if the child spawned processes of its own
-            pending = [c for c in children if c.poll() is None or _group_exists(c.pid)]
+            pending = [c for c in children if c.group_alive(procfs)]
             remaining = deadline - time.monotonic()
             if not pending or remaining <= 0:
                 break
@@ -450,21 +474,9 @@ def stop_children(
             log.warning("component %s: pid %d still running after %.3g s: SIGKILL", child.component, child.pid, grace)
             child.signal_group(signal.SIGKILL)
         for child in children:
-            try:
-                child.process.wait(timeout=max(grace, 1.0))
-            except Exception:
+            # reaped only now, after the last signal to its group
+            if not child.reap(timeout=max(grace, 1.0)):
                 log.error("component %s: pid %d did not exit after SIGKILL", child.component, child.pid)
-            child.poll()
             for relay in child.relays:
                 relay.read_available()
             child.close()
-
-
-def _group_exists(pgid: int) -> bool:
-    try:
-        os.killpg(pgid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -91,6 +94,51 @@ def test_file_errors_name_file_field_and_value(tmp_path: Path, text: str, expect
     message = str(caught.value)
     assert message.startswith(str(path))
     assert expected in message
+
+
+# TOML's \u0000 escape puts a NUL byte in a string
+NUL_FIELDS = [
+    ('[components.a]\nwatch = "pid:1"\nlog = "/var/log/a\\u0000b"\n', "components.a.log: path contains a NUL byte"),
+    ('[components.a]\nexec = "sleep 1\\u0000"\n', "components.a.exec: command contains a NUL byte"),
+    ('[components.a]\nexec = ["sleep", "1\\u0000"]\n', "components.a.exec: command contains a NUL byte"),
+    ('[components.a]\nwatch = "pidfile:/run/a\\u0000b"\n', "components.a.watch: invalid selector 'pidfile:/run/a\\x00b'"),
+]
+
+
+@pytest.mark.parametrize(("text", "expected"), NUL_FIELDS)
+def test_nul_byte_in_a_path_or_command_is_refused_naming_the_field(tmp_path: Path, text: str, expected: str):
+    """A NUL byte in log, exec or a pidfile: path is a configuration error naming the field, not a ValueError later."""
+    path = write(tmp_path, 'robot = "r1"\n' + text)
+    with pytest.raises(ConfigError) as caught:
+        load_config(path)
+    assert str(caught.value).startswith(f"{path}: {expected}")
+    assert "NUL byte" in str(caught.value)
+
+
+def test_nul_byte_given_through_the_loader_flags_is_refused():
+    """The loader's flag arguments are validated alike: a NUL byte in --log or --exec is reported against that flag."""
+    with pytest.raises(ConfigError, match="components.a.log: path contains a NUL byte"):
+        load_config(robot="r1", watch=[("a", "pid:1")], logs=[("a", "x\0y")])
+    with pytest.raises(ConfigError, match="^--exec b=.*: components.b.exec: command contains a NUL byte"):
+        load_config(robot="r1", exec_=[("b", "sleep 1\0")])
+
+
+@pytest.mark.parametrize(("text", "expected"), NUL_FIELDS)
+def test_cli_exits_2_naming_the_field_of_a_nul_byte(tmp_path: Path, text: str, expected: str):
+    """``python -m agent`` given a NUL byte in log, exec or pidfile: exits 2 with a message naming the field, no traceback."""
+    path = write(tmp_path, 'robot = "r1"\n' + text)
+    root = Path(__file__).resolve().parents[1]
+    result = subprocess.run(
+        [sys.executable, "-m", "agent", "--config", str(path), "--connect", "tcp/127.0.0.1:9"],
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2, result.stderr
+    assert expected in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_flag_errors_name_the_flag():

@@ -65,9 +65,12 @@ class Observations:
 
 
 class AgentProcess:
-    """``python -m agent`` as a subprocess, its stdout and stderr collected line by line."""
+    """``python -m agent`` as a subprocess, its stdout and stderr collected line by line.
 
-    def __init__(self, router: Router, *args: str) -> None:
+    With ``read_stdout`` False its stdout is a pipe that nobody reads.
+    """
+
+    def __init__(self, router: Router, *args: str, read_stdout: bool = True) -> None:
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         self.process = subprocess.Popen(
             [sys.executable, "-m", "agent", "--connect", router.endpoint, *args],
@@ -79,9 +82,12 @@ class AgentProcess:
         self.stdout: list[str] = []
         self.stderr: list[str] = []
         self._readers = [
-            threading.Thread(target=self._collect, args=(self.process.stdout, self.stdout), daemon=True),
             threading.Thread(target=self._collect, args=(self.process.stderr, self.stderr), daemon=True),
         ]
+        if read_stdout:
+            self._readers.append(
+                threading.Thread(target=self._collect, args=(self.process.stdout, self.stdout), daemon=True)
+            )
         for reader in self._readers:
             reader.start()
 
@@ -223,6 +229,45 @@ def test_exec_passes_output_through_and_counts_console_rate(router: Router, clea
     assert "to stderr, once" in agent.stderr
     numbers = [int(line.split()[-1]) for line in agent.stdout if line.startswith("talker line")]
     assert numbers == list(range(len(numbers)))  # whole lines, in order, none lost
+
+
+def test_unread_stdout_does_not_stall_the_agent(router: Router, cleanup, tmp_path: Path):
+    """With nobody reading the agent's stdout, a child writing 4 MB is still sampled, every line counted, and SIGTERM still exits 0."""
+    agents, _others, closers = cleanup
+    robot = "live6"
+    go = tmp_path / "go"
+    lines = 64 * 1024
+    writer = python_command(
+        f"""
+        import os, sys, time
+        while not os.path.exists({str(go)!r}):
+            time.sleep(0.02)
+        for _ in range(64):
+            sys.stdout.buffer.write((b"y" * 63 + b"\\n") * 1024)
+        sys.stdout.buffer.flush()
+        time.sleep(120)
+        """
+    )
+    observations = router.observations(robot, "writer")
+    closers.append(observations.close)
+    agent = AgentProcess(
+        router, "--robot", robot, "--exec", f"writer={writer}", "--min-interval", "0.2", "--max-interval", "0.4",
+        read_stdout=False,
+    )
+    agents.append(agent)
+    observations.wait(lambda items: items, "a first observation")
+    go.touch()
+
+    def counted(items: list[Observation]) -> float:
+        return sum(o.metrics.get("console_rate", 0.0) * o.interval for o in items)
+
+    # an agent blocked on its stdout stops sampling: the count would stay near 64 KiB of lines
+    observations.wait(lambda items: abs(counted(items) - lines) < 0.5, f"{lines} lines counted")
+    seen = len(observations.snapshot())
+    observations.wait(lambda items: len(items) >= seen + 2 and items[-1].alive, "sampling to go on")
+    wait_for(lambda: "is not being read" in agent.log(), what="the drop to be said")
+    agent.process.send_signal(signal.SIGTERM)
+    assert agent.wait_exit() == 0
 
 
 def test_topic_rate_is_counted(router: Router, cleanup):

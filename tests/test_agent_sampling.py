@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -14,9 +16,12 @@ from pathlib import Path
 import psutil
 import pytest
 
+from agent.config import load_config
 from agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, parse_io, parse_stat, parse_statm
-from agent.sampler import ProcessWatch
+from agent.sampler import ProcessWatch, Unreadable
 from agent.selector import Selector, own_lineage, resolve
+from agent.service import Agent
+from common.schema import Observation, decode_observation
 from tests.live import wait_for
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads Linux /proc")
@@ -214,6 +219,123 @@ def test_denied_io_leaves_the_byte_rates_out(fake: FakeProc, monkeypatch: pytest
     alive, metrics = watch.sample(now=2.0)
     assert alive
     assert set(metrics) == {"cpu", "memory", "threads", "page_fault_rate"}
+
+
+def open_descriptors() -> int:
+    """How many descriptors this process has open now."""
+    return len(os.listdir("/proc/self/fd"))
+
+
+def test_failed_opens_of_a_process_leak_no_descriptor(fake: FakeProc, monkeypatch: pytest.MonkeyPatch):
+    """100 failed openings (statm missing, or statm denied) leave as many descriptors open as before, and a denied one is unreadable, not an error."""
+    fake.write(70)
+    (fake.root / "70" / "statm").unlink()  # exited between the opens of stat and statm
+    procfs = Procfs(str(fake.root))
+    before = open_descriptors()
+    for _ in range(100):
+        with pytest.raises(ProcessGone):
+            ProcessFiles(procfs, 70)
+    assert open_descriptors() == before
+
+    fake.write(71)
+    real_open = os.open
+
+    def deny_statm(path, *args, **kwargs):
+        if str(path).endswith("/71/statm"):
+            raise PermissionError(errno.EACCES, "Permission denied", path)
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "open", deny_statm)
+    watch = ProcessWatch("c", lambda: resolve(Selector.parse("pid:71"), procfs), procfs)
+    for n in range(100):
+        with pytest.raises(Unreadable, match="pid 71 cannot be read"):
+            watch.sample(now=float(n))
+    assert open_descriptors() == before
+
+
+class Published:
+    """A stand-in for a zenoh publisher: keeps every observation put."""
+
+    def __init__(self) -> None:
+        self.items: list[Observation] = []
+
+    def put(self, payload: bytes) -> None:
+        self.items.append(decode_observation(payload))
+
+
+@pytest.mark.parametrize("code", [errno.EACCES, errno.EIO])
+def test_unreadable_process_is_skipped_not_published_dead(
+    fake: FakeProc, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, code: int
+):
+    """A read error of a process that is still there publishes nothing (never alive=False); alive is false only once no process matches."""
+    fake.write(80, cpu_ticks=0)
+    procfs = Procfs(str(fake.root))
+    clock = [100.0]
+    agent = Agent(
+        load_config(robot="r1", watch=[("c", "pid:80")]),
+        None,  # type: ignore[arg-type]  (no zenoh: the publisher is a stand-in)
+        procfs=procfs,
+        monotonic=lambda: clock[0],
+        wall=lambda: 1.7e9 + clock[0],
+    )
+    component = agent.components[0]
+    published = Published()
+    component.publisher = published  # type: ignore[assignment]
+    real_pread = os.pread
+
+    def failing_pread(fd: int, size: int, offset: int) -> bytes:
+        raise OSError(code, os.strerror(code))
+
+    def sample() -> None:
+        clock[0] += 1.0
+        agent.sample(component, clock[0])
+
+    try:
+        agent.prime()
+        sample()
+        assert [o.alive for o in published.items] == [True]
+        monkeypatch.setattr(os, "pread", failing_pread)
+        sample()
+        sample()
+        assert [o.alive for o in published.items] == [True]  # nothing for the unreadable samples
+        assert component.skipped == 2 and component.seq == 1
+        assert sum("sample skipped" in r.getMessage() for r in caplog.records) == 2
+        monkeypatch.setattr(os, "pread", real_pread)
+        fake.write(80, cpu_ticks=CLOCK_TICKS * 3 // 2)
+        sample()
+        after = published.items[-1]
+        # the skipped samples are inside this observation's interval, and its rates span them
+        assert after.alive and after.seq == 1 and after.interval == pytest.approx(3.0)
+        assert after.metrics["cpu"] == pytest.approx(50.0)
+        # an error once the process is gone is its exit: dead, no process metrics
+        monkeypatch.setattr(os, "pread", failing_pread)
+        fake.exit(80)
+        sample()
+        assert not published.items[-1].alive and published.items[-1].metrics == {}
+    finally:
+        monkeypatch.setattr(os, "pread", real_pread)
+        agent.close()
+
+
+def test_pidfile_that_is_a_fifo_or_holds_a_nul_resolves_to_nothing(tmp_path: Path):
+    """A pidfile: path naming a FIFO, or holding a NUL byte, resolves to no process with a reason, without blocking or raising."""
+    fifo = tmp_path / "nav.pid"
+    os.mkfifo(fifo)
+    procfs = Procfs()
+    results: list = []
+    resolver = threading.Thread(target=lambda: results.append(resolve(Selector.parse(f"pidfile:{fifo}"), procfs)))
+    resolver.daemon = True
+    resolver.start()
+    resolver.join(timeout=5)
+    if resolver.is_alive():  # blocked in open(): give it a writer, then fail
+        os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+        pytest.fail("resolving a FIFO pidfile blocked")
+    resolution = results[0]
+    assert resolution.matches == () and "not a regular file" in (resolution.problem or "")
+    resolution = resolve(Selector("pidfile", f"{tmp_path}/a\0b"), procfs)
+    assert resolution.matches == () and "cannot be read" in (resolution.problem or "")
+    with pytest.raises(ValueError, match="NUL byte"):
+        Selector.parse(f"pidfile:{tmp_path}/a\0b")
 
 
 def test_selector_parse_errors():
