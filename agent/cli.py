@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import sys
 
 from common import transport
 from common.errors import QbfdError
+from common.argtypes import seconds
 
 __all__ = ["add_arguments", "build_parser", "main", "run"]
 
@@ -36,16 +36,6 @@ def _assignment(what: str):
 
     parse.__name__ = f"NAME={what}"  # what argparse shows in its messages
     return parse
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -86,8 +76,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="count lines appended to a log file the component writes (survives rotation)",
     )
     rate = parser.add_argument_group("sampling")
-    rate.add_argument("--min-interval", metavar="S", type=_seconds, default=None, help="fastest sampling interval (default 1.0)")
-    rate.add_argument("--max-interval", metavar="S", type=_seconds, default=None, help="slowest sampling interval (default 5.0)")
+    rate.add_argument("--min-interval", metavar="S", type=seconds, default=None, help="fastest sampling interval (default 1.0)")
+    rate.add_argument("--max-interval", metavar="S", type=seconds, default=None, help="slowest sampling interval (default 5.0)")
     output = parser.add_mutually_exclusive_group()
     output.add_argument("-v", "--verbose", action="store_true", help="log debug messages too")
     output.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")

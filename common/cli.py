@@ -13,6 +13,7 @@ import math
 import sys
 from typing import Sequence
 
+from common.argtypes import non_negative_seconds, seconds
 from common.errors import QbfdError
 from common.process import die_with_parent_from_env
 
@@ -32,26 +33,6 @@ def _key_value(text: str) -> tuple[str, float]:
     if not math.isfinite(number):
         raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a finite number")
     return name, number
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return value
 
 
 def _err(msg: str) -> None:
@@ -160,10 +141,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     rep = sub.add_parser("replay", help="run the filter over a recorded trace (JSON lines)")
     rep.add_argument("--model", required=True, help="model file, compiled JSON, or built-in name")
     rep.add_argument("--trace", required=True, help="trace file (JSON lines), '-' for stdin")
-    rep.add_argument("--slice", type=_positive, default=None, metavar="S", help="group lines into slices of S seconds")
+    rep.add_argument("--slice", type=seconds, default=None, metavar="S", help="group lines into slices of S seconds")
     rep.add_argument(
         "--warmup",
-        type=_non_negative,
+        type=non_negative_seconds,
         default=30.0,
         metavar="S",
         help="seconds of normal operation to learn a baseline from (default 30)",

@@ -3,21 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import math
 
 from common import transport
+from common.argtypes import seconds
 
 COMMANDS = ("deadlock", "endless_loop", "crash", "recover")
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,10 +16,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     robot = sub.add_parser("robot", help="run a simulated robot of real component processes")
     robot.add_argument("--robot", required=True, help="robot name")
     robot.add_argument("--run-dir", default="out/sim", help="where component console logs go (default out/sim)")
-    robot.add_argument("--schedule", type=_seconds, default=None, metavar="S", help="alternate ok and failures, S s each")
+    robot.add_argument("--schedule", type=seconds, default=None, metavar="S", help="alternate ok and failures, S s each")
     robot.add_argument("--schedule-offset", type=int, default=0, help="start the schedule at this failure")
     robot.add_argument("--schedule-start", type=float, default=0.0, metavar="S", help="all ok for the first S s")
-    robot.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S s (default: until Ctrl-C)")
+    robot.add_argument("--duration", type=seconds, default=None, metavar="S", help="stop after S s (default: until Ctrl-C)")
     transport.add_arguments(robot)
     robot.set_defaults(sim_func="sim.robot:run_robot")
 
@@ -41,9 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     inject.set_defaults(sim_func="sim.robot:run_inject")
 
     demo = sub.add_parser("demo", help="router, two simulated robots, agents, diagnoser, failures and the live view")
-    demo.add_argument("--duration", type=_seconds, default=240.0, metavar="S", help="seconds to run (default 240)")
-    demo.add_argument("--state-seconds", type=_seconds, default=30.0, metavar="S", help="length of each state (default 30)")
-    demo.add_argument("--warmup", type=_seconds, default=20.0, metavar="S", help="diagnoser warm-up (default 20)")
+    demo.add_argument("--duration", type=seconds, default=240.0, metavar="S", help="seconds to run (default 240)")
+    demo.add_argument("--state-seconds", type=seconds, default=30.0, metavar="S", help="length of each state (default 30)")
+    demo.add_argument("--warmup", type=seconds, default=20.0, metavar="S", help="diagnoser warm-up (default 20)")
     demo.add_argument("--robots", type=int, default=2, help="number of simulated robots (default 2)")
     demo.add_argument("--run-dir", default="out/demo", help="logs and results (default out/demo)")
     demo.add_argument("--no-view", action="store_true", help="do not draw the live view")
