@@ -54,7 +54,6 @@ class Component:
     robot: str
     name: str
     rule: ResolvedRule
-    first_seen: float
     warm: WarmUp | None = None  # set when the component is created
     plugin: DiagnosisPlugin | None = None
     last_step: float = 0.0
@@ -67,7 +66,6 @@ class Component:
     counters: ComponentCounters = field(default_factory=ComponentCounters)
     last_hint: float = -1e18
     last_publish: float = -1e18
-    dropped_observations: tuple[str, ...] = ()
     intervals: deque = field(default_factory=lambda: deque(maxlen=20))
 
 
@@ -158,7 +156,7 @@ class DiagnosisEngine:
                 self.refused_components += 1
                 return None
             rule = self.config.rule_for(robot, name)
-            comp = Component(robot, name, rule, first_seen=now)
+            comp = Component(robot, name, rule)
             comp.warm = WarmUp(self.settings.warmup, self.settings.warmup_min_samples)
             self.components[key] = comp
             log.info("new component %s/%s: model %s, plug-in %s", robot, name, rule.model.source, rule.plugin)
@@ -176,7 +174,6 @@ class DiagnosisEngine:
             comp.error = f"model {comp.rule.model.source} could not be used: {exc}"
             log.error("%s/%s: %s", comp.robot, comp.name, comp.error)
             return False
-        comp.dropped_observations = tuple(result.dropped)
         for name, why in result.dropped.items():
             log.warning("%s/%s: observation %r left out of the model: %s", comp.robot, comp.name, name, why)
         comp.plugin = plugin
