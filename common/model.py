@@ -545,6 +545,13 @@ class LoadedModel:
     def needs_baseline(self) -> tuple[str, ...]:
         return self.spec.needs_baseline if self.spec is not None else ()
 
+    @property
+    def states(self) -> tuple[str, ...]:
+        if self.spec is not None:
+            return self.spec.states
+        assert self.compiled is not None
+        return self.compiled.states
+
     def compile(self, baseline: Baseline | None = None) -> CompileResult:
         if self.compiled is not None:
             return CompileResult(self.compiled, {})

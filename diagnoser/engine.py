@@ -65,6 +65,7 @@ class Component:
     error: str = ""
     counters: ComponentCounters = field(default_factory=ComponentCounters)
     last_hint: float = -1e18
+    not_running_since: float | None = None  # warm-up only: when the process was last seen gone
     last_publish: float = -1e18
     intervals: deque = field(default_factory=lambda: deque(maxlen=20))
 
@@ -113,6 +114,10 @@ class DiagnosisEngine:
             if comp.error:  # the model could not be compiled: nothing to diagnose with
                 return self._publish(comp, self._warmup_estimate(comp, now, obs))
             assert comp.warm is not None
+            if obs.alive:
+                comp.not_running_since = None
+            elif comp.not_running_since is None:
+                comp.not_running_since = now
             comp.warm.add(evidence, obs.alive, now)
             if not (comp.warm.done(now) and self._start(comp, now)):
                 return self._publish(comp, self._warmup_estimate(comp, now, obs))
@@ -252,9 +257,17 @@ class DiagnosisEngine:
         """Before the plug-in exists: WARN while warming up, ERROR if the model could not be used."""
         assert comp.warm is not None
         stale = self._is_stale(comp, now)
+        down_for = now - comp.not_running_since if comp.not_running_since is not None else 0.0
         if comp.error:
             # nothing to diagnose with: raise the alarm rather than read as healthy
             p_failure, detection, diagnosis, level, message = 1.0, "failure", "unknown", "ERROR", comp.error
+        elif down_for >= self.stale_after(comp):
+            # no process to learn from for this long: that is a failure to report,
+            # not a warm-up to wait for (the model cannot weigh it without a baseline)
+            states = comp.rule.model.states
+            diagnosis = "crash" if "crash" in states else "unknown"
+            p_failure, detection, level = 1.0, "failure", "ERROR"
+            message = f"the process has not been running for {down_for:.0f} s (no baseline learned yet)"
         else:
             p_failure, detection, diagnosis, level = 0.0, "ok", "ok", "STALE" if stale else "WARN"
             if obs is not None and not obs.alive:

@@ -255,3 +255,18 @@ def test_default_staleness_follows_the_agents_longest_interval():
     comp = engine.components[("r1", "slow")]
     assert engine.stale_after(comp) == 30.0
     assert not engine._is_stale(comp, 125.0) and engine._is_stale(comp, 131.0)
+
+
+def test_a_component_that_never_runs_during_warm_up_is_reported_not_warming_forever(engine):
+    """A process gone from the start is WARN for a while, then ERROR 'crash' once down for stale_after."""
+    t = 1000.0
+    est = engine.observe(obs(0, t, alive=False, msg_rate=0.0, console_rate=0.0), t)
+    assert est.level == "WARN" and "not running" in est.message
+    for i in range(1, 7):  # stale_after is 5 s in this fixture
+        t += 1.0
+        est = engine.observe(obs(i, t, alive=False, msg_rate=0.0, console_rate=0.0), t)
+    assert est.level == "ERROR" and est.diagnosis == "crash" and est.detection == "failure"
+    assert "not been running" in est.message
+    t += 1.0
+    est = engine.observe(obs(7, t, **NORMAL), t)  # it starts: back to warming up
+    assert est.level == "WARN" and "warming up" in est.message
