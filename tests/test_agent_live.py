@@ -21,8 +21,6 @@ from common.schema import Hint, Observation, decode_observation, encode
 from common.transport import free_tcp_port, open_session
 from tests.live import wait_for
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the agent reads Linux /proc")
-
 ROOT = Path(__file__).resolve().parents[1]
 SLEEPER = "import time; time.sleep(120)"
 

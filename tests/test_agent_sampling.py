@@ -24,8 +24,6 @@ from agent.service import Agent
 from common.schema import Observation, decode_observation
 from tests.live import wait_for
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads Linux /proc")
-
 # /proc/<pid>/stat and /proc/<pid>/io of a python3 process, recorded on this
 # machine (Linux 6.18); the second stat has a hostile command name.
 RECORDED_STAT = (

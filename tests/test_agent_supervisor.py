@@ -16,9 +16,6 @@ from agent.service import stop_children
 from agent.supervisor import Child
 from tests.live import wait_for
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="supervision reads Linux /proc")
-
-
 def unreaped_child(pid: int) -> bool:
     """Whether ``pid`` is a child of this process not reaped yet (running or a zombie); never reaps it."""
     try:
