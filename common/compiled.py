@@ -20,6 +20,7 @@ import json
 import math
 from bisect import bisect_right
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -132,8 +133,9 @@ class CompiledModel:
     def ok_state(self) -> str:
         return self.states[0]
 
-    @property
+    @cached_property
     def observation_names(self) -> tuple[str, ...]:
+        # asked for on every observation the diagnoser handles: built once
         return tuple(o.name for o in self.observations)
 
     def observation(self, name: str) -> CompiledObservation:

@@ -80,7 +80,6 @@ measured by :mod:`sim.measure` and recorded in ``sim/fixtures/process_states.jso
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import resource
@@ -96,6 +95,7 @@ from dataclasses import dataclass
 import zenoh
 
 from common.process import die_with_parent_from_env
+from common.transport import make_config
 
 __all__ = [
     "FAILURE_KINDS",
@@ -145,15 +145,13 @@ def session_config(
 ) -> zenoh.Config:
     """Zenoh configuration: client of ``connect`` if given, else peer on ``listen``.
 
-    Multicast scouting is off in both modes, so that a session only ever
-    talks to the endpoints it is given.
+    Built by :func:`common.transport.make_config`, so multicast scouting is
+    off as for every qbfd session: a session only talks to the endpoints it
+    is given.
     """
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps("client" if connect else "peer"))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
-    config.insert_json5("listen/endpoints", json.dumps([listen] if listen and not connect else []))
-    return config
+    if connect:
+        return make_config("client", connect=[connect], listen=[])
+    return make_config("peer", connect=[], listen=[listen] if listen else [])
 
 
 def burn_cpu(seconds: float) -> int:

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import zenoh
 
-from common.transport import free_tcp_port
-from sim.component import control_key, out_key, session_config
+from common.transport import free_tcp_port, make_config
+from sim.component import control_key, out_key
 
 __all__ = ["ComponentProcess", "TopicWatch", "free_tcp_port", "loopback_endpoint", "observer_session"]
 
@@ -34,10 +34,8 @@ def loopback_endpoint(port: int | None = None) -> str:
 
 def observer_session(*, connect: str | None = None, listen: str | None = None) -> zenoh.Session:
     """A peer session for observing: connects to ``connect`` and/or listens on ``listen``."""
-    config = session_config(listen=listen)
-    if connect is not None:
-        # A peer, not a client: it must not give up if the component is not listening yet.
-        config.insert_json5("connect/endpoints", f'["{connect}"]')
+    # A peer, not a client: it must not give up if the component is not listening yet.
+    config = make_config("peer", connect=[connect] if connect else [], listen=[listen] if listen else [])
     return zenoh.open(config)
 
 
