@@ -24,12 +24,12 @@ test: $(STAMP)
 # router, two simulated robots with a failure schedule, agents, diagnoser and
 # the live view on loopback; prints live correctness and detection latency
 demo: $(STAMP)
-	$(PY) -m common.cli sim demo --duration $(DURATION)
+	$(PY) -m qbfd sim demo --duration $(DURATION)
 
 # speed, as ratios against a baseline measured side by side in the same run
 bench: $(STAMP)
-	$(PY) -m bench.diagnoser
-	$(PY) -m agent.bench
+	$(PY) -m qbfd.bench.diagnoser
+	$(PY) -m qbfd.agent.bench
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build *.egg-info

@@ -1,10 +1,7 @@
-"""``python -m agent``: run the host agent (the same as ``qbfd agent``)."""
-
-from __future__ import annotations
+"""``python -m qbfd.agent``: the same as ``qbfd agent``, through the same entry path."""
 
 import sys
 
-from agent.cli import main
+from qbfd.cli import main
 
-if __name__ == "__main__":
-    sys.exit(main())
+sys.exit(main(["agent", *sys.argv[1:]]))

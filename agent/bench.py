@@ -2,7 +2,7 @@
 
 ::
 
-    python -m agent.bench [--processes 20] [--rounds 300]
+    python -m qbfd.agent.bench [--processes 20] [--rounds 300]
 
 Starts ``--processes`` sleeping processes and, round after round, samples
 every one of them with each method in turn, so that all methods share the
@@ -32,17 +32,17 @@ import time
 
 import psutil
 
-from agent.config import AgentConfig
-from agent.procfs import Procfs
-from agent.sampler import ProcessWatch
-from agent.selector import Selector, resolve
-from agent.service import Agent
-from common.transport import free_tcp_port, open_session
+from qbfd.agent.config import AgentConfig
+from qbfd.agent.procfs import Procfs
+from qbfd.agent.sampler import ProcessWatch
+from qbfd.agent.selector import Selector, resolve
+from qbfd.agent.service import Agent
+from qbfd.common.transport import free_tcp_port, open_session
 
 
 _ROUTER = """
 import sys, threading, time
-from common.transport import open_session
+from qbfd.common.transport import open_session
 count = [0]
 lock = threading.Lock()
 def on_sample(_sample):
@@ -82,7 +82,7 @@ def _percentiles(values: list[float]) -> tuple[float, float, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m agent.bench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m qbfd.agent.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--processes", type=int, default=20, help="sleeping processes sampled per round")
     parser.add_argument("--rounds", type=int, default=300, help="rounds per method")
     args = parser.parse_args(argv)

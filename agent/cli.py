@@ -1,4 +1,4 @@
-"""``qbfd agent`` / ``python -m agent``: the host agent's command line.
+"""``qbfd agent`` / ``python -m qbfd.agent``: the host agent's command line.
 
 ``add_arguments(parser)`` declares the flags and ``run(args)`` runs the
 agent until SIGINT or SIGTERM, returning the exit status: 0 after a clean
@@ -12,11 +12,11 @@ import argparse
 import logging
 import sys
 
-from common import transport
-from common.errors import QbfdError
-from common.argtypes import seconds
+from qbfd.common import transport
+from qbfd.common.errors import QbfdError
+from qbfd.common.argtypes import seconds
 
-__all__ = ["add_arguments", "build_parser", "main", "run"]
+__all__ = ["add_arguments", "run"]
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -84,17 +84,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     transport.add_arguments(parser)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m agent",
-        description="qbfd host agent: samples robot software components and publishes observations over zenoh.",
-    )
-    add_arguments(parser)
-    return parser
-
-
 def _configure_logging(args: argparse.Namespace) -> None:
-    from agent.console import LogStream, agent_output
+    from qbfd.agent.console import LogStream, agent_output
 
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logger = logging.getLogger("qbfd.agent")
@@ -113,10 +104,10 @@ def _configure_logging(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the agent described by ``args`` until SIGINT/SIGTERM; the exit status."""
     # imported here so that `qbfd --help` does not pay for zenoh start-up
-    from agent.config import load_config
-    from agent.console import agent_output, flush_agent_outputs, start_agent_outputs
-    from agent.service import Agent, StopSignal, stop_children
-    from agent.supervisor import spawn
+    from qbfd.agent.config import load_config
+    from qbfd.agent.console import agent_output, flush_agent_outputs, start_agent_outputs
+    from qbfd.agent.service import Agent, StopSignal, stop_children
+    from qbfd.agent.supervisor import spawn
 
     _configure_logging(args)
     agent_output(sys.stdout, started=False)  # for the children's stdout, once they are spawned
@@ -163,6 +154,3 @@ def run(args: argparse.Namespace) -> int:
         stop.close()
         flush_agent_outputs(_FLUSH_TIMEOUT)
 
-
-def main(argv: list[str] | None = None) -> int:
-    return run(build_parser().parse_args(argv))

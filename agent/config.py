@@ -50,10 +50,10 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from agent.rate import RatePolicy
-from agent.selector import Selector
-from common.errors import ConfigError, InvalidNameError
-from common.keys import NAME_PATTERN, validate_name
+from qbfd.agent.rate import RatePolicy
+from qbfd.agent.selector import Selector
+from qbfd.common.errors import ConfigError, InvalidNameError
+from qbfd.common.keys import NAME_PATTERN, validate_name
 
 __all__ = ["AgentConfig", "ComponentConfig", "load_config"]
 

@@ -32,8 +32,8 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, ProcStat
-from agent.selector import Resolution
+from qbfd.agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, ProcStat
+from qbfd.agent.selector import Resolution
 
 __all__ = ["PROCESS_METRICS", "ProcessWatch", "Reading", "Unreadable", "rates"]
 

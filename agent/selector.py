@@ -23,7 +23,7 @@ from collections.abc import Collection
 from dataclasses import dataclass, field
 from stat import S_ISREG
 
-from agent.procfs import ProcessGone, Procfs, ProcStat
+from qbfd.agent.procfs import ProcessGone, Procfs, ProcStat
 
 __all__ = ["SELECTOR_KINDS", "Resolution", "Selector", "own_lineage", "resolve"]
 

@@ -28,17 +28,17 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from agent.config import AgentConfig, ComponentConfig
-from agent.console import LogFollower, PipeRelay
-from agent.counters import EventCounter, RateReader
-from agent.procfs import ProcessGone, Procfs
-from agent.rate import RatePolicy, SamplingRate
-from agent.sampler import ProcessWatch, Unreadable
-from agent.selector import Resolution, Selector, own_lineage, resolve
-from agent.supervisor import Child
-from common.errors import DecodeError
-from common.keys import agent_key, hint_key, obs_key
-from common.schema import Hint, Observation, decode_hint, encode
+from qbfd.agent.config import AgentConfig, ComponentConfig
+from qbfd.agent.console import LogFollower, PipeRelay
+from qbfd.agent.counters import EventCounter, RateReader
+from qbfd.agent.procfs import ProcessGone, Procfs
+from qbfd.agent.rate import RatePolicy, SamplingRate
+from qbfd.agent.sampler import ProcessWatch, Unreadable
+from qbfd.agent.selector import Resolution, Selector, own_lineage, resolve
+from qbfd.agent.supervisor import Child
+from qbfd.common.errors import DecodeError
+from qbfd.common.keys import agent_key, hint_key, obs_key
+from qbfd.common.schema import Hint, Observation, decode_hint, encode
 
 __all__ = ["Agent", "MonitoredComponent", "StopSignal", "stop_children"]
 
@@ -435,7 +435,7 @@ def stop_children(
 
     Their output is relayed until they are gone. A further stop request
     (a second Ctrl-C) cuts the grace period short. A child that exited
-    earlier is still unreaped (see :mod:`agent.supervisor`), so its group
+    earlier is still unreaped (see :mod:`qbfd.agent.supervisor`), so its group
     number cannot have been reused: what it spawned is stopped too. A child
     already reaped is never signalled.
     """

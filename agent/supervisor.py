@@ -25,10 +25,10 @@ import sys
 from collections.abc import Callable
 from typing import BinaryIO
 
-from agent.console import ConsoleOutput, PipeRelay, agent_output
-from agent.procfs import ProcessGone, Procfs
-from common.errors import ConfigError
-from common.process import death_signal_setter
+from qbfd.agent.console import ConsoleOutput, PipeRelay, agent_output
+from qbfd.agent.procfs import ProcessGone, Procfs
+from qbfd.common.errors import ConfigError
+from qbfd.common.process import death_signal_setter
 
 __all__ = ["Child", "spawn"]
 

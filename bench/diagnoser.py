@@ -2,7 +2,7 @@
 
 ::
 
-    python -m bench.diagnoser [--components 2000] [--rounds 7]
+    python -m qbfd.bench.diagnoser [--components 2000] [--rounds 7]
 
 The machine is shared and noisy, so every figure is measured interleaved
 with a baseline and reported as a ratio: the baseline is ``msgpack.unpackb``
@@ -27,11 +27,11 @@ from typing import Callable
 import msgpack
 import numpy as np
 
-from common.model import Baseline, compile_model, load_builtin
-from common.schema import Observation, decode_observation_fast, encode
-from diagnoser.config import load_config
-from diagnoser.dbn import BatchedQbfdFilter, QbfdFilter
-from diagnoser.engine import DiagnosisEngine
+from qbfd.common.model import Baseline, compile_model, load_builtin
+from qbfd.common.schema import Observation, decode_observation_fast, encode
+from qbfd.diagnoser.config import load_config
+from qbfd.diagnoser.dbn import BatchedQbfdFilter, QbfdFilter
+from qbfd.diagnoser.engine import DiagnosisEngine
 
 NORMAL = {"cpu": 12.0, "memory": 3.0e7, "threads": 4.0, "msg_rate": 10.0, "console_rate": 2.0}
 
@@ -43,7 +43,7 @@ def _cpu(fn: Callable[[], None]) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.diagnoser", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m qbfd.bench.diagnoser", description=__doc__.splitlines()[0])
     parser.add_argument("--components", type=int, default=2000)
     parser.add_argument("--rounds", type=int, default=7)
     args = parser.parse_args(argv)

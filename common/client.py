@@ -11,9 +11,9 @@ from typing import Any, Iterable
 
 import zenoh
 
-from common import keys, transport
-from common.errors import DecodeError, InvalidNameError
-from common.schema import Estimate, FleetState, RobotState, decode
+from qbfd.common import keys, transport
+from qbfd.common.errors import DecodeError, InvalidNameError
+from qbfd.common.schema import Estimate, FleetState, RobotState, decode
 
 LEVEL_STYLE = {"OK": "\033[32m", "WARN": "\033[33m", "ERROR": "\033[31m", "STALE": "\033[35m"}
 RESET = "\033[0m"

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from common.errors import ModelError
+from qbfd.common.errors import ModelError
 
 FORMAT = "qbfd-compiled/1"
 

@@ -22,7 +22,7 @@ import reprlib
 from dataclasses import dataclass
 from typing import Literal
 
-from common.errors import InvalidNameError
+from qbfd.common.errors import InvalidNameError
 
 __all__ = [
     "ALL_AGENTS",

@@ -24,8 +24,8 @@ from typing import Annotated, Any, Literal, Mapping, Sequence, Union
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from common.compiled import ROW_SUM_TOLERANCE, CompiledModel, CompiledObservation
-from common.errors import ModelError
+from qbfd.common.compiled import ROW_SUM_TOLERANCE, CompiledModel, CompiledObservation
+from qbfd.common.errors import ModelError
 
 NAME_PATTERN = r"^[A-Za-z_][A-Za-z0-9_.-]*$"
 
@@ -320,7 +320,7 @@ def load_model(path: str | Path) -> ModelSpec:
 
 def builtin_model_path(name: str = "generic") -> Path:
     """Path of a model shipped with qbfd (``common/models/NAME.toml``)."""
-    path = Path(str(resources.files("common") / "models" / f"{name}.toml"))
+    path = Path(str(resources.files("qbfd.common") / "models" / f"{name}.toml"))
     if not path.exists():
         raise ModelError(name, [f"no built-in model named {name!r}"])
     return path

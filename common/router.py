@@ -11,7 +11,7 @@ import logging
 import signal
 import threading
 
-from common.transport import DEFAULT_ENDPOINT, open_session
+from qbfd.common.transport import DEFAULT_ENDPOINT, open_session
 
 log = logging.getLogger("qbfd.router")
 

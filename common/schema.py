@@ -35,8 +35,8 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from common.errors import DecodeError, InvalidNameError
-from common.keys import NAME_PATTERN, validate_name
+from qbfd.common.errors import DecodeError, InvalidNameError
+from qbfd.common.keys import NAME_PATTERN, validate_name
 
 __all__ = [
     "MAX_MESSAGE_BYTES",

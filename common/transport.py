@@ -17,7 +17,7 @@ from typing import Sequence
 
 import zenoh
 
-from common.errors import ConfigError
+from qbfd.common.errors import ConfigError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 

@@ -1,7 +1,7 @@
-"""``python -m diagnoser``: the same as ``qbfd diagnoser``."""
+"""``python -m qbfd.diagnoser``: the same as ``qbfd diagnoser``, through the same entry path."""
 
 import sys
 
-from common.cli import main
+from qbfd.cli import main
 
 sys.exit(main(["diagnoser", *sys.argv[1:]]))

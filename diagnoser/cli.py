@@ -1,11 +1,14 @@
-"""``qbfd diagnoser`` / ``python -m diagnoser``: flags and start-up."""
+"""``qbfd diagnoser`` / ``python -m qbfd.diagnoser`` (flags and start-up) and ``qbfd replay``."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import sys
 
-from common import transport
+from qbfd.common import transport
+from qbfd.common.argtypes import non_negative_seconds, seconds
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,8 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from diagnoser.config import load_config
-    from diagnoser.service import run_forever
+    from qbfd.diagnoser.config import load_config
+    from qbfd.diagnoser.service import run_forever
 
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     config = load_config(
@@ -37,4 +40,47 @@ def run(args: argparse.Namespace) -> int:
         run_forever(session, config)
     finally:
         session.close()
+    return 0
+
+
+def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``qbfd replay``."""
+    parser.add_argument("--model", required=True, help="model file, compiled JSON, or built-in name")
+    parser.add_argument("--trace", required=True, help="trace file (JSON lines), '-' for stdin")
+    parser.add_argument("--slice", type=seconds, default=None, metavar="S", help="group lines into slices of S seconds")
+    parser.add_argument(
+        "--warmup",
+        type=non_negative_seconds,
+        default=30.0,
+        metavar="S",
+        help="seconds of normal operation to learn a baseline from (default 30)",
+    )
+    parser.add_argument(
+        "--plugin",
+        default="qbfd",
+        help="diagnosis method: qbfd (paper), qbfd_soft, fault_signature, mmae, or an installed plug-in",
+    )
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    from qbfd.common.model import load_any
+    from qbfd.diagnoser.replay import replay
+
+    loaded = load_any(args.model)
+    source = args.trace
+    handle = sys.stdin if source == "-" else open(source, encoding="utf-8")
+    try:
+        for result in replay(
+            loaded,
+            handle,
+            source=source,
+            slice_seconds=args.slice,
+            warmup=args.warmup,
+            plugin=args.plugin,
+            notify=lambda m: print(f"replay: {m}", file=sys.stderr, flush=True),
+        ):
+            sys.stdout.write(json.dumps(result) + "\n")
+    finally:
+        if handle is not sys.stdin:
+            handle.close()
     return 0

@@ -32,10 +32,10 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from common.errors import ConfigError, ModelError
-from common.model import LoadedModel, load_any
-from diagnoser.plugins import plugin_class
-from diagnoser.recombination import Gate
+from qbfd.common.errors import ConfigError, ModelError
+from qbfd.common.model import LoadedModel, load_any
+from qbfd.diagnoser.plugins import plugin_class
+from qbfd.diagnoser.recombination import Gate
 
 
 class _Strict(BaseModel):

@@ -28,7 +28,7 @@ from typing import Mapping
 
 import numpy as np
 
-from common.compiled import CompiledModel
+from qbfd.common.compiled import CompiledModel
 
 #: Below this total likelihood the evidence is treated as impossible (see module docstring).
 IMPOSSIBLE_EVIDENCE = 1e-300

@@ -2,7 +2,7 @@
 
 Pure: it takes decoded observations and the current time and returns
 estimates, robot and fleet states and hints; it never touches zenoh, so it
-is tested with plain data and a fake clock. :mod:`diagnoser.service` wraps it
+is tested with plain data and a fake clock. :mod:`qbfd.diagnoser.service` wraps it
 with the network.
 
 Per component the life is: *warm-up* (the baseline of normal operation is
@@ -28,11 +28,11 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Iterable
 
-from common.model import WarmUp
-from common.schema import Estimate, FleetState, Hint, Observation, RobotState
-from diagnoser.config import LoadedConfig, ResolvedRule
-from diagnoser.plugins import DiagnosisPlugin, PluginEstimate, create
-from diagnoser.recombination import ChildState, Gate, any_of, evaluate, expected_failed, worst
+from qbfd.common.model import WarmUp
+from qbfd.common.schema import Estimate, FleetState, Hint, Observation, RobotState
+from qbfd.diagnoser.config import LoadedConfig, ResolvedRule
+from qbfd.diagnoser.plugins import DiagnosisPlugin, PluginEstimate, create
+from qbfd.diagnoser.recombination import ChildState, Gate, any_of, evaluate, expected_failed, worst
 
 log = logging.getLogger("qbfd.diagnoser")
 

@@ -19,14 +19,14 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator, Mapping
 
-from common.compiled import CompiledModel
-from common.errors import TraceError
-from common.model import LoadedModel, WarmUp
-from diagnoser.dbn import decide
+from qbfd.common.compiled import CompiledModel
+from qbfd.common.errors import TraceError
+from qbfd.common.model import LoadedModel, WarmUp
+from qbfd.diagnoser.dbn import decide
 
 #: As the live diagnoser's default (``warmup_min_samples``).
 WARMUP_MIN_SAMPLES = 5
-from diagnoser.plugins import DiagnosisPlugin, create, plugin_class
+from qbfd.diagnoser.plugins import DiagnosisPlugin, create, plugin_class
 
 
 @dataclass(frozen=True)

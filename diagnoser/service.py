@@ -28,11 +28,11 @@ from typing import Any, Callable
 
 import zenoh
 
-from common import keys
-from common.errors import DecodeError, InvalidNameError
-from common.schema import Estimate, FleetState, RobotState, decode_observation_fast, encode
-from diagnoser.config import LoadedConfig
-from diagnoser.engine import DiagnosisEngine
+from qbfd.common import keys
+from qbfd.common.errors import DecodeError, InvalidNameError
+from qbfd.common.schema import Estimate, FleetState, RobotState, decode_observation_fast, encode
+from qbfd.diagnoser.config import LoadedConfig
+from qbfd.diagnoser.engine import DiagnosisEngine
 
 log = logging.getLogger("qbfd.diagnoser")
 

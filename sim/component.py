@@ -5,7 +5,7 @@ robot system, so that qbfd can observe it from outside exactly as it would
 observe a real one (paper, section IV-A: CPU, memory, threads, message rate,
 console output rate; no help from the component)::
 
-    python -m sim.component --robot R --name NAME [--listen-from UPSTREAM]
+    python -m qbfd.sim.component --robot R --name NAME [--listen-from UPSTREAM]
         --rate HZ --threads N --work-ms MS [--print-every K]
         (--connect ENDPOINT | --listen ENDPOINT) [--fail-at SECONDS:KIND]
 
@@ -74,7 +74,7 @@ session and exits with status 0. If the cycle thread does not stop within
 signal it received (default action), as an unresponsive process would.
 
 What these states look like from outside on the development machine is
-measured by :mod:`sim.measure` and recorded in ``sim/fixtures/process_states.json``.
+measured by :mod:`qbfd.sim.measure` and recorded in ``sim/fixtures/process_states.json``.
 """
 
 from __future__ import annotations
@@ -94,8 +94,8 @@ from dataclasses import dataclass
 
 import zenoh
 
-from common.process import die_with_parent_from_env
-from common.transport import make_config
+from qbfd.common.process import die_with_parent_from_env
+from qbfd.common.transport import make_config
 
 __all__ = [
     "FAILURE_KINDS",
@@ -415,7 +415,7 @@ def _parse_fail_at(text: str) -> tuple[float, str]:
 def parse_args(argv: Sequence[str] | None = None) -> ComponentConfig:
     """Parse the command line into a validated :class:`ComponentConfig`."""
     parser = argparse.ArgumentParser(
-        prog="python -m sim.component",
+        prog="python -m qbfd.sim.component",
         description="A simulated robot software component with injectable failures.",
     )
     add = parser.add_argument

@@ -1,7 +1,7 @@
 """``make demo`` / ``qbfd sim demo``: the whole product on loopback, with real failures.
 
 Starts a zenoh router in-process on a free loopback port, the diagnoser, two
-simulated robots (:mod:`sim.robot`, four real component processes each, a
+simulated robots (:mod:`qbfd.sim.robot`, four real component processes each, a
 failure schedule of 30 s states) and one agent per robot that watches the
 components from outside (process selectors, topic counters, console logs).
 While it runs it draws the live view; at the end it prints the live
@@ -31,15 +31,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from common import keys
-from common.client import render
-from common.schema import Estimate, FleetState, RobotState, decode
-from common.errors import DecodeError
-from common.process import child_env
-from common.transport import free_tcp_port, open_session
-from sim.robot import DEFAULT_COMPONENTS, watch_selector
+from qbfd.common import keys
+from qbfd.common.client import render
+from qbfd.common.schema import Estimate, FleetState, RobotState, decode
+from qbfd.common.errors import DecodeError
+from qbfd.common.process import child_env
+from qbfd.common.transport import free_tcp_port, open_session
+from qbfd.sim.robot import DEFAULT_COMPONENTS, watch_selector
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclass
@@ -145,8 +144,7 @@ class Children:
     def start(self, name: str, args: list[str]) -> subprocess.Popen:
         out = open(self.run_dir / f"{name}.log", "w")
         proc = subprocess.Popen(
-            [sys.executable, "-m", "common.cli", *args],
-            cwd=ROOT,
+            [sys.executable, "-m", "qbfd", *args],
             stdout=out,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,

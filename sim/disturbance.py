@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.compiled import CompiledModel
+from qbfd.common.compiled import CompiledModel
 
 #: The paper's grid: mean factor -1, -0.875, ..., 1 and variance factor 0, 0.125, ..., 2.
 MEAN_FACTORS = tuple(round(-1 + 0.125 * i, 3) for i in range(17))

@@ -1,10 +1,10 @@
 """The paper's evaluation (section IV): every method over the disturbance grid.
 
-For each run (a synthetic trace of :mod:`sim.traces`) the built-in generic
+For each run (a synthetic trace of :mod:`qbfd.sim.traces`) the built-in generic
 model learns its baseline from the run's undisturbed warm-up, exactly as the
 live diagnoser would, and is then fixed: the disturbance is measurement
 trouble the model was not built for. For every cell (mu, v) of the grid the
-run's reported values are disturbed (:mod:`sim.disturbance`) and every method
+run's reported values are disturbed (:mod:`qbfd.sim.disturbance`) and every method
 sees the same disturbed values, slice by slice, through the plug-in interface
 the live service uses.
 
@@ -26,11 +26,11 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from common.compiled import CompiledModel
-from common.model import Baseline, compile_model, load_builtin
-from diagnoser.plugins import create
-from sim.disturbance import MEAN_FACTORS, VARIANCE_FACTORS, disturb
-from sim.traces import FIXTURE, OK, Trace, TraceSettings, generate_run, load_levels
+from qbfd.common.compiled import CompiledModel
+from qbfd.common.model import Baseline, compile_model, load_builtin
+from qbfd.diagnoser.plugins import create
+from qbfd.sim.disturbance import MEAN_FACTORS, VARIANCE_FACTORS, disturb
+from qbfd.sim.traces import FIXTURE, OK, Trace, TraceSettings, generate_run, load_levels
 
 METHODS = ("qbfd", "qbfd_soft", "fault_signature", "mmae")
 PAPER = {
@@ -290,7 +290,7 @@ def main_eval(
     path = write_results(result, out)
     print(f"wrote {path} ({result.seconds:.0f} s)")
     if figures:
-        from sim.figures import write_figures
+        from qbfd.sim.figures import write_figures
 
         for fig in write_figures(result.to_dict(), out):
             print(f"wrote {fig}")

@@ -1,6 +1,6 @@
 """Figures of the evaluation, after the paper's Fig. 3, 5 and 6.
 
-Reads the ``results.json`` written by :mod:`sim.evaluation` (a plain dict), so
+Reads the ``results.json`` written by :mod:`qbfd.sim.evaluation` (a plain dict), so
 figures can be redrawn without re-running the grid.
 """
 
@@ -100,13 +100,13 @@ def durations(results: dict, out: Path) -> Path | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Redraw the figures from a results.json: ``python -m sim.figures RESULTS.json OUTDIR``."""
+    """Redraw the figures from a results.json: ``python -m qbfd.sim.figures RESULTS.json OUTDIR``."""
     import json
     import sys
 
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 2:
-        print("usage: python -m sim.figures RESULTS.json OUTDIR", file=sys.stderr)
+        print("usage: python -m qbfd.sim.figures RESULTS.json OUTDIR", file=sys.stderr)
         return 2
     for path in write_figures(json.loads(Path(args[0]).read_text()), Path(args[1])):
         print(f"wrote {path}")

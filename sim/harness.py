@@ -1,6 +1,6 @@
-"""Run a :mod:`sim.component` as a real subprocess and watch it from outside.
+"""Run a :mod:`qbfd.sim.component` as a real subprocess and watch it from outside.
 
-Used by :mod:`sim.measure` and by the tests. Everything here observes the
+Used by :mod:`qbfd.sim.measure` and by the tests. Everything here observes the
 component only the way a monitor could: its stdout pipe (console lines), its
 zenoh output topic (messages), and the operating system (psutil).
 """
@@ -19,12 +19,11 @@ from pathlib import Path
 
 import zenoh
 
-from common.transport import free_tcp_port, make_config
-from sim.component import control_key, out_key
+from qbfd.common.transport import free_tcp_port, make_config
+from qbfd.sim.component import control_key, out_key
 
 __all__ = ["ComponentProcess", "TopicWatch", "free_tcp_port", "loopback_endpoint", "observer_session"]
 
-_REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def loopback_endpoint(port: int | None = None) -> str:
@@ -71,12 +70,12 @@ class TopicWatch:
 
 
 class ComponentProcess:
-    """A ``python -m sim.component`` subprocess whose console lines are timestamped.
+    """A ``python -m qbfd.sim.component`` subprocess whose console lines are timestamped.
 
     Parameters
     ----------
     args:
-        Command-line arguments of :mod:`sim.component` (without the program).
+        Command-line arguments of :mod:`qbfd.sim.component` (without the program).
     robot, name:
         The same names as in ``args``, to build the component's keys.
     """
@@ -84,7 +83,7 @@ class ComponentProcess:
     def __init__(self, args: Sequence[str], *, robot: str, name: str):
         self.robot = robot
         self.name = name
-        self.command = [sys.executable, "-m", "sim.component", *args]
+        self.command = [sys.executable, "-m", "qbfd.sim.component", *args]
         self._lock = threading.Lock()
         self.line_times: list[float] = []
         self.lines: list[str] = []
@@ -94,7 +93,6 @@ class ComponentProcess:
         self._eof = threading.Event()
         self.proc = subprocess.Popen(
             self.command,
-            cwd=_REPO_ROOT,
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
             stdin=subprocess.DEVNULL,

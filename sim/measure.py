@@ -2,10 +2,10 @@
 
 ::
 
-    python -m sim.measure --out sim/fixtures/process_states.json [--seconds-per-state 25]
+    python -m qbfd.sim.measure --out sim/fixtures/process_states.json [--seconds-per-state 25]
 
 For every configuration in :data:`CONFIGURATIONS` and every failure kind of
-:mod:`sim.component`, a fresh component process is started (peer mode on a
+:mod:`qbfd.sim.component`, a fresh component process is started (peer mode on a
 free loopback port; this script's own zenoh peer session connects to it, no
 router), observed in normal operation, then the failure is injected through
 the component's control topic and the process is observed in the failed
@@ -60,8 +60,8 @@ from pathlib import Path
 import numpy as np
 import psutil
 
-from sim.component import FAILURE_KINDS
-from sim.harness import ComponentProcess, TopicWatch, loopback_endpoint, observer_session
+from qbfd.sim.component import FAILURE_KINDS
+from qbfd.sim.harness import ComponentProcess, TopicWatch, loopback_endpoint, observer_session
 
 __all__ = ["CONFIGURATIONS", "OBSERVATIONS", "main", "measure_configuration", "summarise"]
 
@@ -287,7 +287,7 @@ def _machine() -> dict[str, object]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Measure every configuration and write the fixture."""
-    parser = argparse.ArgumentParser(prog="python -m sim.measure", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m qbfd.sim.measure", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("sim/fixtures/process_states.json"),
                         help="fixture to write (default sim/fixtures/process_states.json)")
     parser.add_argument("--seconds-per-state", type=int, default=25, metavar="S",
@@ -307,7 +307,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "machine": _machine(),
             "load_average_1min_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
-            "command": " ".join(["python -m sim.measure", *(argv if argv is not None else sys.argv[1:])]),
+            "command": " ".join(["python -m qbfd.sim.measure", *(argv if argv is not None else sys.argv[1:])]),
             "seconds_per_state": args.seconds_per_state,
             "warmup_skipped_after_injection_s": WARMUP_S,
             "settle_skipped_after_start_s": SETTLE_S,

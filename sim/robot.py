@@ -1,6 +1,6 @@
 """A simulated robot: a small system of real component processes, with failures on command.
 
-``qbfd sim robot --robot R`` starts four :mod:`sim.component` processes that
+``qbfd sim robot --robot R`` starts four :mod:`qbfd.sim.component` processes that
 form a pipeline, each publishing on its own zenoh key at its own rate, doing
 real CPU work in a few threads and printing to its console::
 
@@ -40,9 +40,9 @@ from typing import Any
 
 import zenoh
 
-from common import keys, transport
-from common.errors import ConfigError
-from common.process import child_env
+from qbfd.common import keys, transport
+from qbfd.common.errors import ConfigError
+from qbfd.common.process import child_env
 
 log = logging.getLogger("qbfd.sim")
 
@@ -80,7 +80,7 @@ def component_command(robot: str, spec: ComponentSpec, connect: list[str]) -> li
     cmd = [
         sys.executable,
         "-m",
-        "sim.component",
+        "qbfd.sim.component",
         "--robot",
         robot,
         "--name",

@@ -9,7 +9,7 @@ learns its baseline exactly as the live diagnoser does.
 What the component really does is simulated once a second: each observation
 follows its state's level with AR(1) noise, levels and noise taken from
 measurements of real processes put into those states on this machine
-(``sim/fixtures/process_states.json``, made by ``python -m sim.measure``).
+(``sim/fixtures/process_states.json``, made by ``python -m qbfd.sim.measure``).
 
 What the monitor reports is not that signal but what an adaptive monitor
 (CARE, [3] of the paper) sees: every observation is sampled on its own

@@ -11,7 +11,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from common.transport import free_tcp_port, open_session
+from qbfd.common.transport import free_tcp_port, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,12 +50,12 @@ def client(endpoint: str) -> Iterator[Any]:
 
 @contextmanager
 def qbfd_process(*args: str, env: dict[str, str] | None = None, capture: bool = False) -> Iterator[subprocess.Popen]:
-    """``python -m common.cli ARGS`` as a subprocess in its own process group; stopped and reaped on exit.
+    """``python -m qbfd ARGS`` as a subprocess in its own process group; stopped and reaped on exit.
 
     Output is discarded unless ``capture`` (then read it: a full pipe blocks the child).
     """
     proc = subprocess.Popen(
-        [sys.executable, "-m", "common.cli", *args],
+        [sys.executable, "-m", "qbfd", *args],
         cwd=ROOT,
         stdout=subprocess.PIPE if capture else subprocess.DEVNULL,
         stderr=subprocess.STDOUT,

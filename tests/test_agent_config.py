@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from agent.cli import build_parser
-from agent.config import AgentConfig, load_config
-from common.errors import ConfigError
+from qbfd.cli import build_parser
+from qbfd.agent.config import AgentConfig, load_config
+from qbfd.common.errors import ConfigError
 
 GOOD = """
 robot = "r1"
@@ -51,8 +51,8 @@ def test_good_file_loads_with_defaults(tmp_path: Path):
 
 def test_flags_alone_and_flags_over_the_file(tmp_path: Path):
     """Flags build a configuration on their own, and add to or replace what the file says."""
-    args = build_parser().parse_args(
-        ["--robot", "r2", "--watch", "a=pid:1", "--exec", "b=sleep 'ten seconds'", "--topic", "a=x/y", "--topic", "a=x/z"]
+    args = build_parser("agent").parse_args(
+        ["agent", "--robot", "r2", "--watch", "a=pid:1", "--exec", "b=sleep 'ten seconds'", "--topic", "a=x/y", "--topic", "a=x/z"]
     )
     config = load_config(robot=args.robot, watch=args.watch, exec_=args.exec, topics=args.topic)
     assert config.components["a"].topics == ["x/y", "x/z"]
@@ -125,11 +125,11 @@ def test_nul_byte_given_through_the_loader_flags_is_refused():
 
 @pytest.mark.parametrize(("text", "expected"), NUL_FIELDS)
 def test_cli_exits_2_naming_the_field_of_a_nul_byte(tmp_path: Path, text: str, expected: str):
-    """``python -m agent`` given a NUL byte in log, exec or pidfile: exits 2 with a message naming the field, no traceback."""
+    """``python -m qbfd.agent`` given a NUL byte in log, exec or pidfile: exits 2 with a message naming the field, no traceback."""
     path = write(tmp_path, 'robot = "r1"\n' + text)
     root = Path(__file__).resolve().parents[1]
     result = subprocess.run(
-        [sys.executable, "-m", "agent", "--config", str(path), "--connect", "tcp/127.0.0.1:9"],
+        [sys.executable, "-m", "qbfd.agent", "--config", str(path), "--connect", "tcp/127.0.0.1:9"],
         cwd=root,
         env={**os.environ, "PYTHONPATH": str(root)},
         capture_output=True,
@@ -155,11 +155,11 @@ def test_flag_errors_name_the_flag():
 
 def test_argparse_refuses_malformed_assignments(capsys: pytest.CaptureFixture[str]):
     """--watch without NAME= and a non-positive interval are usage errors."""
-    parser = build_parser()
+    parser = build_parser("agent")
     for argv, expected in (
-        (["--watch", "pid:1"], "expected NAME=SELECTOR, got 'pid:1'"),
-        (["--min-interval", "0"], "must be a finite number of seconds > 0"),
-        (["--max-interval", "nan"], "must be a finite number of seconds > 0"),
+        (["agent", "--watch", "pid:1"], "expected NAME=SELECTOR, got 'pid:1'"),
+        (["agent", "--min-interval", "0"], "must be a finite number of seconds > 0"),
+        (["agent", "--max-interval", "nan"], "must be a finite number of seconds > 0"),
     ):
         with pytest.raises(SystemExit) as caught:
             parser.parse_args(argv)

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from agent import console
-from agent.console import ConsoleOutput, LogFollower, PipeRelay
-from agent.counters import EventCounter, RateReader
+from qbfd.agent import console
+from qbfd.agent.console import ConsoleOutput, LogFollower, PipeRelay
+from qbfd.agent.counters import EventCounter, RateReader
 from tests.live import wait_for
 
 

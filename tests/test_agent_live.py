@@ -16,9 +16,9 @@ from typing import Any
 import psutil
 import pytest
 
-from common.keys import agent_key, hint_key, obs_key
-from common.schema import Hint, Observation, decode_observation, encode
-from common.transport import free_tcp_port, open_session
+from qbfd.common.keys import agent_key, hint_key, obs_key
+from qbfd.common.schema import Hint, Observation, decode_observation, encode
+from qbfd.common.transport import free_tcp_port, open_session
 from tests.live import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,7 +63,7 @@ class Observations:
 
 
 class AgentProcess:
-    """``python -m agent`` as a subprocess, its stdout and stderr collected line by line.
+    """``python -m qbfd.agent`` as a subprocess, its stdout and stderr collected line by line.
 
     With ``read_stdout`` False its stdout is a pipe that nobody reads.
     """
@@ -71,7 +71,7 @@ class AgentProcess:
     def __init__(self, router: Router, *args: str, read_stdout: bool = True) -> None:
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "agent", "--connect", router.endpoint, *args],
+            [sys.executable, "-m", "qbfd.agent", "--connect", router.endpoint, *args],
             cwd=ROOT,
             env=env,
             stdout=subprocess.PIPE,

@@ -6,7 +6,7 @@ import random
 
 import pytest
 
-from agent.rate import DEFAULT_FLOORS, RatePolicy, SamplingRate, significant_change
+from qbfd.agent.rate import DEFAULT_FLOORS, RatePolicy, SamplingRate, significant_change
 
 STEADY = {"cpu": 10.0, "memory": 100e6, "threads": 4.0, "msg_rate": 20.0}
 

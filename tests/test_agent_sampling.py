@@ -16,12 +16,12 @@ from pathlib import Path
 import psutil
 import pytest
 
-from agent.config import load_config
-from agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, parse_io, parse_stat, parse_statm
-from agent.sampler import ProcessWatch, Unreadable
-from agent.selector import Selector, own_lineage, resolve
-from agent.service import Agent
-from common.schema import Observation, decode_observation
+from qbfd.agent.config import load_config
+from qbfd.agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, parse_io, parse_stat, parse_statm
+from qbfd.agent.sampler import ProcessWatch, Unreadable
+from qbfd.agent.selector import Selector, own_lineage, resolve
+from qbfd.agent.service import Agent
+from qbfd.common.schema import Observation, decode_observation
 from tests.live import wait_for
 
 # /proc/<pid>/stat and /proc/<pid>/io of a python3 process, recorded on this

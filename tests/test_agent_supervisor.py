@@ -11,9 +11,9 @@ import time
 import psutil
 import pytest
 
-from agent.procfs import Procfs
-from agent.service import stop_children
-from agent.supervisor import Child
+from qbfd.agent.procfs import Procfs
+from qbfd.agent.service import stop_children
+from qbfd.agent.supervisor import Child
 from tests.live import wait_for
 
 def unreaped_child(pid: int) -> bool:

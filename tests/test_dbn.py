@@ -8,8 +8,8 @@ import warnings
 import numpy as np
 import pytest
 
-from common.compiled import CompiledModel
-from diagnoser.dbn import BatchedQbfdFilter, QbfdFilter, decide
+from qbfd.common.compiled import CompiledModel
+from qbfd.diagnoser.dbn import BatchedQbfdFilter, QbfdFilter, decide
 from tests.oracles import brute_force_posterior, forward_filter, random_compiled, random_evidence
 
 

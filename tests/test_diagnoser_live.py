@@ -7,9 +7,9 @@ import time
 import msgpack
 import pytest
 
-from common import keys
-from common.client import query
-from common.schema import Estimate, FleetState, Observation, RobotState, encode
+from qbfd.common import keys
+from qbfd.common.client import query
+from qbfd.common.schema import Estimate, FleetState, Observation, RobotState, encode
 from tests.live import client, qbfd_process, router, wait_for
 
 NORMAL = {"cpu": 20.0, "memory": 30e6, "threads": 4.0, "msg_rate": 10.0, "console_rate": 2.0}

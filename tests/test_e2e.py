@@ -16,9 +16,9 @@ import sys
 import time
 import pytest
 
-from common.client import query
-from common.schema import Estimate, FleetState, RobotState
-from sim.robot import DEFAULT_COMPONENTS, watch_selector
+from qbfd.common.client import query
+from qbfd.common.schema import Estimate, FleetState, RobotState
+from qbfd.sim.robot import DEFAULT_COMPONENTS, watch_selector
 from tests.live import ROOT, client, qbfd_process, router, stop_group, wait_for
 
 DIAGNOSIS_BOUND = 8.0
@@ -54,17 +54,17 @@ def system(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("e2e")
     with router() as endpoint:
         diag = subprocess.Popen(
-            [sys.executable, "-m", "common.cli", "diagnoser", "--connect", endpoint, "--warmup", "6",
+            [sys.executable, "-m", "qbfd", "diagnoser", "--connect", endpoint, "--warmup", "6",
              "--stale-after", "4", "--log-level", "WARNING"],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         )
         robot = subprocess.Popen(
-            [sys.executable, "-m", "common.cli", "sim", "robot", "--robot", "r1", "--connect", endpoint,
+            [sys.executable, "-m", "qbfd", "sim", "robot", "--robot", "r1", "--connect", endpoint,
              "--run-dir", str(run_dir)],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         )
         agent = subprocess.Popen(
-            [sys.executable, "-m", "common.cli", *agent_args("r1", endpoint, run_dir)],
+            [sys.executable, "-m", "qbfd", *agent_args("r1", endpoint, run_dir)],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         )
         try:
@@ -112,19 +112,19 @@ def test_wildcard_get_returns_exactly_the_robots_components(system):
     """`qbfd get 'qbfd/r1/*/estimate' --json` returns one line per component of r1 and nothing else."""
     endpoint, _, _, _ = system
     proc = subprocess.run(
-        [sys.executable, "-m", "common.cli", "get", "qbfd/r1/*/estimate", "--json", "--connect", endpoint],
+        [sys.executable, "-m", "qbfd", "get", "qbfd/r1/*/estimate", "--json", "--connect", endpoint],
         cwd=ROOT, capture_output=True, text=True, timeout=30,
     )
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(line) for line in proc.stdout.splitlines()]
     assert sorted(x["key"] for x in lines) == sorted(f"qbfd/r1/{c}/estimate" for c in COMPONENTS)
     table = subprocess.run(
-        [sys.executable, "-m", "common.cli", "get", "qbfd/**", "--connect", endpoint],
+        [sys.executable, "-m", "qbfd", "get", "qbfd/**", "--connect", endpoint],
         cwd=ROOT, capture_output=True, text=True, timeout=30,
     )
     assert "fleet:" in table.stdout and "planner" in table.stdout and "r1" in table.stdout
     watch = subprocess.run(
-        [sys.executable, "-m", "common.cli", "watch", "--once", "--connect", endpoint],
+        [sys.executable, "-m", "qbfd", "watch", "--once", "--connect", endpoint],
         cwd=ROOT, capture_output=True, text=True, timeout=30,
     )
     assert watch.returncode == 0, watch.stderr
@@ -136,9 +136,16 @@ def test_agent_watches_a_process_it_did_not_start_by_name(system, tmp_path):
     endpoint, session, run_dir, _ = system
     exe = tmp_path / "qbfd-e2e-comp"
     exe.symlink_to(sys.executable)  # the process name (comm) is the name it is executed by
-    # run through the symlink, python does not find its virtual environment by itself
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *site.getsitepackages()])}
-    cmd = [str(exe), "-m", "sim.component", "--robot", "r2", "--name", "solo", "--rate", "10", "--threads", "1",
+    # run through the symlink, python does not find its virtual environment by
+    # itself: a sitecustomize adds its site-packages as site directories, so
+    # that their .pth files (the editable install's import hook) run too
+    hook = tmp_path / "site-hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(
+        "import site\n" + "".join(f"site.addsitedir({p!r})\n" for p in site.getsitepackages())
+    )
+    env = {**os.environ, "PYTHONPATH": str(hook)}
+    cmd = [str(exe), "-m", "qbfd.sim.component", "--robot", "r2", "--name", "solo", "--rate", "10", "--threads", "1",
            "--work-ms", "5", "--connect", endpoint]
 
     def start():

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from common.schema import Observation
-from diagnoser.config import load_config
-from diagnoser.engine import DiagnosisEngine
+from qbfd.common.schema import Observation
+from qbfd.diagnoser.config import load_config
+from qbfd.diagnoser.engine import DiagnosisEngine
 
 
 def obs(seq, t, robot="r1", component="planner", alive=True, **metrics):
@@ -167,7 +167,7 @@ def test_hints_ask_for_evidence_while_failing(engine):
 
 def test_bad_config_names_file_and_field(tmp_path):
     """An unknown key, a bad gate or an unknown plug-in stops start-up with the file and field named."""
-    from common.errors import ConfigError
+    from qbfd.common.errors import ConfigError
 
     cfg = tmp_path / "d.toml"
     cfg.write_text("[diagnoser]\nslise = 1.0\n")
@@ -196,7 +196,7 @@ def test_a_restarted_agent_is_recognised_even_if_its_first_samples_are_lost(engi
 
 def test_a_plugin_returning_an_invalid_estimate_is_error_not_frozen(engine, monkeypatch):
     """A posterior that does not sum to 1 makes the component ERROR with the reason, instead of raising."""
-    from diagnoser.plugins import PluginEstimate
+    from qbfd.diagnoser.plugins import PluginEstimate
 
     t, seq = warmed(engine)
     comp = engine.components[("r1", "planner")]

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.compiled import CompiledModel
-from sim.disturbance import MEAN_FACTORS, VARIANCE_FACTORS, bin_widths, disturb
-from sim.evaluation import Run, evaluate_run, score
-from sim.traces import OK, Level, Trace, TraceSettings, generate_run
+from qbfd.common.compiled import CompiledModel
+from qbfd.sim.disturbance import MEAN_FACTORS, VARIANCE_FACTORS, bin_widths, disturb
+from qbfd.sim.evaluation import Run, evaluate_run, score
+from qbfd.sim.traces import OK, Level, Trace, TraceSettings, generate_run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -179,7 +179,7 @@ def test_quick_eval_writes_results_and_figures(tmp_path):
     """`qbfd eval --quick` writes results.json with every method's grid and the PNG figures."""
     out = tmp_path / "eval"
     proc = subprocess.run(
-        [sys.executable, "-m", "common.cli", "eval", "--quick", "--out", str(out)],
+        [sys.executable, "-m", "qbfd", "eval", "--quick", "--out", str(out)],
         cwd=ROOT,
         capture_output=True,
         text=True,

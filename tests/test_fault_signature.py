@@ -6,11 +6,11 @@ import random
 
 import pytest
 
-from common.compiled import CompiledModel
-from common.errors import ConfigError
-from common.model import compile_model, parse_model
-from diagnoser.plugins import create
-from diagnoser.plugins.fault_signature import FaultSignaturePlugin, expected_levels
+from qbfd.common.compiled import CompiledModel
+from qbfd.common.errors import ConfigError
+from qbfd.common.model import compile_model, parse_model
+from qbfd.diagnoser.plugins import create
+from qbfd.diagnoser.plugins.fault_signature import FaultSignaturePlugin, expected_levels
 
 NORMAL = {"cpu": 20.0, "rate": 3.0, "alive": 1.0}
 DEADLOCK = {"cpu": 0.1, "rate": 0.0, "alive": 1.0}

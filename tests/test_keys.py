@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import keys
-from common.errors import InvalidNameError
-from common.keys import (
+from qbfd.common import keys
+from qbfd.common.errors import InvalidNameError
+from qbfd.common.keys import (
     ALL_ESTIMATES,
     ALL_HINTS,
     ALL_OBS,

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from common.compiled import CompiledModel, CompiledObservation
-from common.errors import ConfigError
-from common.model import compile_model, parse_model
-from diagnoser.plugins import create
-from diagnoser.plugins.mmae import MmaePlugin, bin_centres_widths, floor_probabilities
+from qbfd.common.compiled import CompiledModel, CompiledObservation
+from qbfd.common.errors import ConfigError
+from qbfd.common.model import compile_model, parse_model
+from qbfd.diagnoser.plugins import create
+from qbfd.diagnoser.plugins.mmae import MmaePlugin, bin_centres_widths, floor_probabilities
 
 NORMAL = {"cpu": 20.0, "rate": 3.0, "alive": 1.0}
 DEADLOCK = {"cpu": 0.1, "rate": 0.0, "alive": 1.0}

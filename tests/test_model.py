@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.compiled import FORMAT, CompiledModel, CompiledObservation
-from common.errors import ModelError
-from common.model import Baseline, compile_model, load_any, load_builtin, load_model, parse_model, per_slice
+from qbfd.common.compiled import FORMAT, CompiledModel, CompiledObservation
+from qbfd.common.errors import ModelError
+from qbfd.common.model import Baseline, compile_model, load_any, load_builtin, load_model, parse_model, per_slice
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -644,7 +644,7 @@ def test_generic_model_idle_component_does_not_look_deadlocked():
 
 def test_generic_model_idle_component_stays_ok_over_time():
     """After the default 30-sample warm-up, two minutes of idle readings are still diagnosed as ok."""
-    from diagnoser.dbn import QbfdFilter
+    from qbfd.diagnoser.dbn import QbfdFilter
 
     b = normal_baseline(cpu=(0.0, 0.3), msg=(0.0, 0.0), console=(0.0, 0.0))
     f = QbfdFilter(compile_model(load_builtin(), b).model)
@@ -751,7 +751,7 @@ def test_non_finite_baseline_never_gives_an_invalid_compiled_model(tmp_path):
 # ----------------------------------------------------------------------- CLI
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "common.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=60
+        [sys.executable, "-m", "qbfd", *args], cwd=ROOT, capture_output=True, text=True, timeout=60
     )
 
 

@@ -8,10 +8,10 @@ import textwrap
 import numpy as np
 import pytest
 
-from common.compiled import CompiledModel
-from common.errors import ConfigError
-from diagnoser.dbn import TransitionPower
-from diagnoser.plugins import available, create, plugin_class
+from qbfd.common.compiled import CompiledModel
+from qbfd.common.errors import ConfigError
+from qbfd.diagnoser.dbn import TransitionPower
+from qbfd.diagnoser.plugins import available, create, plugin_class
 
 MODEL = CompiledModel.from_dict(
     {
@@ -106,7 +106,7 @@ def test_third_party_plugin_is_found_through_the_entry_point_group(tmp_path, mon
     (tmp_path / "qbfd_thirdparty.py").write_text(
         textwrap.dedent(
             '''
-            from diagnoser.plugins.base import DiagnosisPlugin, estimate_from_posterior
+            from qbfd.diagnoser.plugins.base import DiagnosisPlugin, estimate_from_posterior
 
             class AlwaysStuck(DiagnosisPlugin):
                 name = "always_stuck"
@@ -149,7 +149,7 @@ def test_short_steps_add_up_without_fractional_powers():
 
 def test_batched_filter_with_elapsed_times_matches_single_filters():
     """Rows stepped by different elapsed times in one batch equal single filters stepped by the same times."""
-    from diagnoser.dbn import BatchedQbfdFilter, QbfdFilter
+    from qbfd.diagnoser.dbn import BatchedQbfdFilter, QbfdFilter
 
     batch = BatchedQbfdFilter(MODEL, 3)
     singles = [QbfdFilter(MODEL) for _ in range(3)]

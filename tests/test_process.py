@@ -10,7 +10,7 @@ import textwrap
 
 import psutil
 
-from common.process import DIE_WITH_PARENT_ENV, child_env
+from qbfd.common.process import DIE_WITH_PARENT_ENV, child_env
 from tests.live import ROOT, wait_for
 
 
@@ -20,7 +20,7 @@ def test_a_child_asked_to_die_with_its_parent_is_killed_when_the_parent_is():
         f"""
         import subprocess, sys, time
         sys.path.insert(0, {str(ROOT)!r})
-        from common.process import child_env
+        from qbfd.common.process import child_env
         code = "import sys; sys.path.insert(0, {str(ROOT)!r}); from common.process import die_with_parent_from_env; die_with_parent_from_env(); print('armed', flush=True); import time; time.sleep(60)"
         child = subprocess.Popen([sys.executable, "-c", code], env=child_env())
         print(child.pid, flush=True)

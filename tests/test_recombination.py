@@ -8,7 +8,7 @@ import random
 import pytest
 from pydantic import ValidationError
 
-from diagnoser.recombination import ChildState, Gate, any_of, evaluate, expected_failed, p_at_least, worst
+from qbfd.diagnoser.recombination import ChildState, Gate, any_of, evaluate, expected_failed, p_at_least, worst
 
 
 def brute_force(gate: Gate, p: dict[str, float]) -> float:

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def qbfd(*args: str, stdin: str | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "common.cli", *args],
+        [sys.executable, "-m", "qbfd", *args],
         cwd=ROOT,
         input=stdin,
         capture_output=True,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from common.transport import free_tcp_port
+from qbfd.common.transport import free_tcp_port
 from tests.live import client, qbfd_process, wait_for
 
 

@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from common.errors import DecodeError
-from common.schema import (
+from qbfd.common.errors import DecodeError
+from qbfd.common.schema import (
     MAX_MESSAGE_BYTES,
     MAX_METRICS,
     Estimate,
@@ -601,7 +601,7 @@ def test_unknown_kind_is_a_programming_error():
 
 def test_hint_round_trips_and_refuses_a_zero_interval():
     """A hint survives encode/decode; an interval or ttl of zero is refused with the field named."""
-    from common.schema import Hint, decode_hint
+    from qbfd.common.schema import Hint, decode_hint
 
     hint = Hint(robot="r1", component="planner", t=10.0, interval=0.5, ttl=6.0, reason="uncertain")
     assert decode_hint(encode(hint)) == hint

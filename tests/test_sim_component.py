@@ -1,6 +1,6 @@
 """Real-process tests of sim.component: normal operation and each injected failure.
 
-Every test starts real ``python -m sim.component`` processes on free loopback
+Every test starts real ``python -m qbfd.sim.component`` processes on free loopback
 ports and observes them only from outside (zenoh topic, stdout pipe, psutil).
 Waiting is polling with a deadline; the only fixed waits are the intervals
 over which CPU use is measured.
@@ -16,8 +16,8 @@ from collections.abc import Callable, Iterator
 import psutil
 import pytest
 
-from sim.component import MESSAGE_FORMAT, ComponentConfig, parse_args
-from sim.harness import ComponentProcess, TopicWatch, loopback_endpoint, observer_session
+from qbfd.sim.component import MESSAGE_FORMAT, ComponentConfig, parse_args
+from qbfd.sim.harness import ComponentProcess, TopicWatch, loopback_endpoint, observer_session
 
 START_TIMEOUT_S = 15.0
 ROBOT = "t1"

@@ -7,7 +7,7 @@ import time
 
 import psutil
 
-from sim.robot import FAILURES, Schedule
+from qbfd.sim.robot import FAILURES, Schedule
 from tests.live import client, qbfd_process, router, wait_for
 
 

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from common.errors import ConfigError
-from common.transport import DEFAULT_ENDPOINT, make_config
+from qbfd.common.errors import ConfigError
+from qbfd.common.transport import DEFAULT_ENDPOINT, make_config
 
 
 def scouting(config) -> object:

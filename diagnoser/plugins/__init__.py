@@ -14,17 +14,17 @@ import importlib
 from importlib.metadata import entry_points
 from typing import Any, Mapping
 
-from common.compiled import CompiledModel
-from common.errors import ConfigError
-from diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings
+from qbfd.common.compiled import CompiledModel
+from qbfd.common.errors import ConfigError
+from qbfd.diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings
 
 ENTRY_POINT_GROUP = "qbfd.plugins"
 
 BUILTIN: dict[str, str] = {
-    "qbfd": "diagnoser.plugins.qbfd:QbfdPlugin",
-    "qbfd_soft": "diagnoser.plugins.qbfd_soft:SoftQbfdPlugin",
-    "fault_signature": "diagnoser.plugins.fault_signature:FaultSignaturePlugin",
-    "mmae": "diagnoser.plugins.mmae:MmaePlugin",
+    "qbfd": "qbfd.diagnoser.plugins.qbfd:QbfdPlugin",
+    "qbfd_soft": "qbfd.diagnoser.plugins.qbfd_soft:SoftQbfdPlugin",
+    "fault_signature": "qbfd.diagnoser.plugins.fault_signature:FaultSignaturePlugin",
+    "mmae": "qbfd.diagnoser.plugins.mmae:MmaePlugin",
 }
 
 __all__ = ["DiagnosisPlugin", "PluginEstimate", "PluginSettings", "available", "create", "plugin_class"]

@@ -18,8 +18,8 @@ from typing import Any, ClassVar, Mapping
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from common.compiled import CompiledModel
-from common.errors import ConfigError
+from qbfd.common.compiled import CompiledModel
+from qbfd.common.errors import ConfigError
 
 
 @dataclass(frozen=True)

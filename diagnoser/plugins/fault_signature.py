@@ -20,8 +20,8 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import Field
 
-from common.compiled import CompiledModel
-from diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings, estimate_from_posterior
+from qbfd.common.compiled import CompiledModel
+from qbfd.diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings, estimate_from_posterior
 
 #: A CPT entry counts as "expected" when it is at least 1/K minus this, so a
 #: uniform row renormalised with round-off still reads as "no constraint".

@@ -17,10 +17,10 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import Field
 
-from common.compiled import CompiledModel, CompiledObservation
-from common.errors import ConfigError
-from diagnoser.dbn import TransitionPower
-from diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings, estimate_from_posterior
+from qbfd.common.compiled import CompiledModel, CompiledObservation
+from qbfd.common.errors import ConfigError
+from qbfd.diagnoser.dbn import TransitionPower
+from qbfd.diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings, estimate_from_posterior
 
 #: Variance floor, relative: no hypothesis' variance of an observation is
 #: below ``VARIANCE_FLOOR_FRACTION * scale**2``, where ``scale`` is the

@@ -10,9 +10,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from common.compiled import CompiledModel
-from diagnoser.dbn import QbfdFilter
-from diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings
+from qbfd.common.compiled import CompiledModel
+from qbfd.diagnoser.dbn import QbfdFilter
+from qbfd.diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings
 
 
 class QbfdSettings(PluginSettings):

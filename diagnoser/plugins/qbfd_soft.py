@@ -24,10 +24,10 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import Field
 
-from common.compiled import CompiledModel, CompiledObservation
-from diagnoser.dbn import IMPOSSIBLE_EVIDENCE
-from diagnoser.plugins.base import PluginEstimate, PluginSettings
-from diagnoser.plugins.qbfd import QbfdPlugin
+from qbfd.common.compiled import CompiledModel, CompiledObservation
+from qbfd.diagnoser.dbn import IMPOSSIBLE_EVIDENCE
+from qbfd.diagnoser.plugins.base import PluginEstimate, PluginSettings
+from qbfd.diagnoser.plugins.qbfd import QbfdPlugin
 
 _SQRT2 = math.sqrt(2.0)
 
