@@ -32,6 +32,22 @@ DEFAULT_FLOORS: dict[str, float] = {
     "page_fault_rate": 100.0,
     "read_bytes_rate": 64.0 * 1024.0,
     "write_bytes_rate": 64.0 * 1024.0,
+    "input_rate": 1.0,
+    # an idle event loop wakes ~10 times a second for its timers: a few
+    # switches per second either way is its normal jitter
+    "ctx_voluntary_rate": 5.0,
+    "ctx_involuntary_rate": 5.0,
+    # shares of the threads: one thread of ten changing what it waits for
+    **dict.fromkeys(
+        (
+            "threads_running", "threads_event_wait", "threads_lock_wait", "threads_timer_sleep",
+            "threads_disk_wait", "threads_stopped", "threads_unclassified",
+        ),
+        0.1,
+    ),
+    "socket_pending_bytes": 4096.0,  # one page of unread data comes and goes
+    "socket_connections": 0.5,  # any change of the count is significant
+    "listen_backlog": 0.5,
 }
 #: Floor of a metric not listed in the floors.
 DEFAULT_FLOOR = 1.0

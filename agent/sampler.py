@@ -12,6 +12,12 @@ process, with a new pid, is found at the next sample), keeps the process's
 ``page_fault_rate``  minor + major page faults per second
 ``read_bytes_rate``  bytes per second through read() and friends (same user only)
 ``write_bytes_rate`` bytes per second through write() and friends (same user only)
+``ctx_voluntary_rate``, ``ctx_involuntary_rate``
+                     context switches per second over all threads (:mod:`.threads`)
+``threads_<category>`` fraction of the threads running, waiting for an event,
+                     for a lock, for a timer, for the disk, or stopped
+``socket_pending_bytes``, ``socket_connections``, ``listen_backlog``
+                     what waits for the process on its TCP sockets (:mod:`.sockets`)
 
 A rate needs the counters at the start of the interval. When the process
 was found during the interval, it started either during the interval (a
@@ -34,6 +40,8 @@ from dataclasses import dataclass
 
 from qbfd.agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, ProcStat
 from qbfd.agent.selector import Resolution
+from qbfd.agent.sockets import SocketFiles, SocketTotals, socket_metrics
+from qbfd.agent.threads import CATEGORIES, ThreadFiles, ThreadSample, switch_rates, thread_shares
 
 __all__ = ["PROCESS_METRICS", "ProcessWatch", "Reading", "Unreadable", "rates"]
 
@@ -47,7 +55,16 @@ PROCESS_METRICS = (
     "page_fault_rate",
     "read_bytes_rate",
     "write_bytes_rate",
+    "ctx_voluntary_rate",
+    "ctx_involuntary_rate",
+    *(f"threads_{category}" for category in CATEGORIES),
+    "threads_unclassified",
+    "socket_pending_bytes",
+    "socket_connections",
+    "listen_backlog",
 )
+# A process with no thread examined yet: every thread found later is new.
+_NO_THREADS = ThreadSample(0, {}, 0, 0, {})
 
 
 class Unreadable(Exception):
@@ -65,13 +82,24 @@ class Reading:
     fds: int | None
     read_chars: int | None
     write_chars: int | None
+    #: what the threads were doing, None if not read or unreadable
+    threads: ThreadSample | None = None
+    #: the TCP sockets, None if not read or unreadable
+    sockets: SocketTotals | None = None
 
 
-def rates(previous: Reading | None, current: Reading, clock_ticks: int = CLOCK_TICKS) -> dict[str, float]:
+def rates(
+    previous: Reading | None,
+    current: Reading,
+    clock_ticks: int = CLOCK_TICKS,
+    interval_start_ticks: float | None = None,
+) -> dict[str, float]:
     """The metrics of one interval, from the readings at its ends.
 
-    Levels (memory, threads, fds) need only ``current``; rates need
-    ``previous``, of the same process, and are left out without it.
+    Levels (memory, threads, fds, thread shares, sockets) need only
+    ``current``; rates need ``previous``, of the same process, and are left
+    out without it. ``interval_start_ticks`` (clock ticks after boot) tells
+    which threads started during the interval (see :func:`switch_rates`).
     """
     stat = current.stat
     pages = stat.rss_pages if current.resident_pages is None else current.resident_pages
@@ -81,6 +109,10 @@ def rates(previous: Reading | None, current: Reading, clock_ticks: int = CLOCK_T
     }
     if current.fds is not None:
         metrics["fds"] = float(current.fds)
+    if current.threads is not None:
+        metrics.update(thread_shares(current.threads))
+    if current.sockets is not None:
+        metrics.update(socket_metrics(current.sockets))
     if previous is None:
         return metrics
     elapsed = current.at - previous.at
@@ -96,13 +128,15 @@ def rates(previous: Reading | None, current: Reading, clock_ticks: int = CLOCK_T
         metrics["read_bytes_rate"] = max(0, current.read_chars - previous.read_chars) / elapsed
     if current.write_chars is not None and previous.write_chars is not None:
         metrics["write_bytes_rate"] = max(0, current.write_chars - previous.write_chars) / elapsed
+    if current.threads is not None and previous.threads is not None:
+        metrics.update(switch_rates(previous.threads, current.threads, elapsed, interval_start_ticks))
     return metrics
 
 
 def _zero_reading(at: float, stat: ProcStat, fds: int | None, io_known: bool) -> Reading:
-    """The counters of a process at its start: every cumulative counter is 0."""
+    """The counters of a process at its start: every cumulative counter is 0, no thread yet."""
     zero = dataclasses.replace(stat, minflt=0, majflt=0, cpu_ticks=0, threads=0, rss_pages=0)
-    return Reading(at, zero, 0, fds, 0 if io_known else None, 0 if io_known else None)
+    return Reading(at, zero, 0, fds, 0 if io_known else None, 0 if io_known else None, _NO_THREADS)
 
 
 class ProcessWatch:
@@ -116,13 +150,30 @@ class ProcessWatch:
         Returns the processes that are the component now, oldest first.
     procfs:
         Where to read ``/proc``.
+    wait_evidence:
+        Whether to read the threads (context switches, what they wait for)
+        and the TCP sockets too; off, a sample costs what it did without them.
+    machine:
+        The architecture whose system call numbers to use (``os.uname().machine``).
     """
 
-    def __init__(self, component: str, find: Callable[[], Resolution], procfs: Procfs) -> None:
+    def __init__(
+        self,
+        component: str,
+        find: Callable[[], Resolution],
+        procfs: Procfs,
+        *,
+        wait_evidence: bool = True,
+        machine: str | None = None,
+    ) -> None:
         self.component = component
         self._find = find
         self._procfs = procfs
+        self._wait_evidence = wait_evidence
+        self._machine = machine
         self._files: ProcessFiles | None = None
+        self._threads: ThreadFiles | None = None
+        self._sockets: SocketFiles | None = None
         # start time of the watched process, to tell it from a successor under its pid
         self._start_ticks: int | None = None
         self._previous: Reading | None = None
@@ -157,6 +208,9 @@ class ProcessWatch:
         except OSError as exc:
             # it is there (it was just resolved), but its files cannot be opened
             raise Unreadable(f"pid {oldest.pid} cannot be read ({exc.strerror or exc})") from None
+        if self._wait_evidence:
+            self._threads = ThreadFiles(self._procfs.path(oldest.pid, "task"), self._machine)
+            self._sockets = SocketFiles(f"{self._procfs.root}/{oldest.pid}")
         self.pid = oldest.pid
         self._start_ticks = oldest.start_ticks
         log.info("component %s: watching pid %d (%s)", self.component, oldest.pid, oldest.comm)
@@ -165,19 +219,29 @@ class ProcessWatch:
             self._previous = _zero_reading(self._last_sample, oldest, None, True)
         return True
 
-    def _started_since(self, stat: ProcStat, seconds_ago: float) -> bool:
-        """Did the process start within the last ``seconds_ago`` seconds?"""
+    def _since_ticks(self, seconds_ago: float) -> float | None:
+        """The time ``seconds_ago`` seconds back, in clock ticks after boot (None if unknown).
+
+        Start times and /proc/uptime are both counted in 10 ms ticks, so a
+        process or thread forked just after that time may look up to two
+        ticks older; its counters then held at most that much activity.
+        """
         try:
             uptime = self._procfs.uptime()
         except (OSError, ValueError, IndexError):
-            return False
-        # start times and /proc/uptime are both counted in 10 ms ticks, so a
-        # process forked just after the previous sample may look up to two
-        # ticks older; its counters then held at most that much activity
-        slack = 2.0 / CLOCK_TICKS
-        return stat.start_ticks / CLOCK_TICKS >= uptime - seconds_ago - slack
+            return None
+        return (uptime - seconds_ago) * CLOCK_TICKS - 2.0
+
+    def _started_since(self, stat: ProcStat, seconds_ago: float) -> bool:
+        """Did the process start within the last ``seconds_ago`` seconds?"""
+        since = self._since_ticks(seconds_ago)
+        return since is not None and stat.start_ticks >= since
 
     def _detach(self, why: str, level: int = logging.INFO) -> None:
+        for files in (self._threads, self._sockets):
+            if files is not None:
+                files.close()
+        self._threads = self._sockets = None
         if self._files is not None:
             self._files.close()
             log.log(level, "component %s: pid %s %s", self.component, self.pid, why)
@@ -203,9 +267,19 @@ class ProcessWatch:
         pages = self._files.resident_pages()
         fds = self._files.fds()
         io = self._files.io()
+        threads = self._threads.sample(stat.threads) if self._threads is not None else None
+        sockets = self._sockets.sample(fds) if self._sockets is not None else None
         if io is None:
-            return Reading(now, stat, pages, fds, None, None)
-        return Reading(now, stat, pages, fds, io.read_chars, io.write_chars)
+            return Reading(now, stat, pages, fds, None, None, threads, sockets)
+        return Reading(now, stat, pages, fds, io.read_chars, io.write_chars, threads, sockets)
+
+    def _interval_start_ticks(self, previous: Reading | None, current: Reading) -> float | None:
+        """The start of the interval in ticks after boot, read only if a thread is new (rarely)."""
+        if previous is None or previous.threads is None or current.threads is None:
+            return None
+        if not current.threads.switches.keys() - previous.threads.switches.keys():
+            return None
+        return self._since_ticks(current.at - previous.at)
 
     def sample(self, now: float) -> tuple[bool, dict[str, float]]:
         """Whether the component's process is alive at ``now`` (monotonic s), and its metrics.
@@ -242,7 +316,7 @@ class ProcessWatch:
                 # kept open, with the previous reading: the next sample's
                 # rates then span the skipped one too
                 raise Unreadable(f"pid {self.pid} cannot be read ({exc.strerror or exc})") from None
-            metrics = rates(self._previous, reading)
+            metrics = rates(self._previous, reading, interval_start_ticks=self._interval_start_ticks(self._previous, reading))
             self._previous = reading
             return True, metrics
         return False, {}

@@ -199,18 +199,23 @@ def test_zombie_is_not_alive(fake: FakeProc):
     assert watch.sample(now=2.0) == (False, {})
 
 
+def deny_opens(monkeypatch: pytest.MonkeyPatch, suffix: str) -> None:
+    """Make ``os.open`` of every path ending in ``suffix`` fail with EACCES, as a hardened procfs does for another user."""
+    real_open = os.open
+
+    def deny(path, *args, **kwargs):
+        if str(path).endswith(suffix):
+            raise PermissionError(errno.EACCES, "Permission denied", path)
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "open", deny)
+
+
 def test_denied_io_leaves_the_byte_rates_out(fake: FakeProc, monkeypatch: pytest.MonkeyPatch):
     """Another user's process: io and fd are unreadable, the rest is still sampled."""
     fake.write(50)
     procfs = Procfs(str(fake.root))
-    real_open = os.open
-
-    def deny(path, *args, **kwargs):
-        if str(path).endswith("/io"):
-            raise PermissionError(13, "Permission denied", path)
-        return real_open(path, *args, **kwargs)
-
-    monkeypatch.setattr(os, "open", deny)
+    deny_opens(monkeypatch, "/io")
     monkeypatch.setattr(os, "listdir", lambda path: (_ for _ in ()).throw(PermissionError(13, "denied")))
     watch = ProcessWatch("c", lambda: resolve(Selector.parse("pid:50"), procfs), procfs)
     watch.sample(now=1.0)
@@ -236,14 +241,7 @@ def test_failed_opens_of_a_process_leak_no_descriptor(fake: FakeProc, monkeypatc
     assert open_descriptors() == before
 
     fake.write(71)
-    real_open = os.open
-
-    def deny_statm(path, *args, **kwargs):
-        if str(path).endswith("/71/statm"):
-            raise PermissionError(errno.EACCES, "Permission denied", path)
-        return real_open(path, *args, **kwargs)
-
-    monkeypatch.setattr(os, "open", deny_statm)
+    deny_opens(monkeypatch, "/71/statm")
     watch = ProcessWatch("c", lambda: resolve(Selector.parse("pid:71"), procfs), procfs)
     for n in range(100):
         with pytest.raises(Unreadable, match="pid 71 cannot be read"):
