@@ -43,38 +43,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE.toml", default=None, help="configuration file (TOML)")
     parser.add_argument("--robot", metavar="R", default=None, help="robot this host belongs to")
     components = parser.add_argument_group("components (repeatable; flags add to the configuration file)")
-    components.add_argument(
-        "--watch",
-        metavar="NAME=SELECTOR",
-        type=_assignment("SELECTOR"),
-        action="append",
-        default=[],
-        help="watch an existing process: pid:N, name:PROCNAME, cmd:REGEX (on the joined command line) or pidfile:PATH",
-    )
-    components.add_argument(
-        "--exec",
-        metavar="NAME=COMMAND",
-        type=_assignment("COMMAND"),
-        action="append",
-        default=[],
-        help="start and supervise COMMAND (split like a shell); its output is passed through and counted",
-    )
-    components.add_argument(
-        "--topic",
-        metavar="NAME=KEYEXPR",
-        type=_assignment("KEYEXPR"),
-        action="append",
-        default=[],
-        help="count samples per second on a zenoh key expression the component publishes on",
-    )
-    components.add_argument(
-        "--log",
-        metavar="NAME=PATH",
-        type=_assignment("PATH"),
-        action="append",
-        default=[],
-        help="count lines appended to a log file the component writes (survives rotation)",
-    )
+    for flag, what, help_text in (
+        ("--watch", "SELECTOR",
+         "watch an existing process: pid:N, name:PROCNAME, cmd:REGEX (on the joined command line) or pidfile:PATH"),
+        ("--exec", "COMMAND",
+         "start and supervise COMMAND (split like a shell); its output is passed through and counted"),
+        ("--topic", "KEYEXPR", "count samples per second on a zenoh key expression the component publishes on"),
+        ("--input", "KEYEXPR",
+         "count samples per second on a zenoh key expression the component subscribes to (its demand)"),
+        ("--log", "PATH", "count lines appended to a log file the component writes (survives rotation)"),
+    ):
+        components.add_argument(
+            flag, metavar=f"NAME={what}", type=_assignment(what), action="append", default=[], help=help_text
+        )
     rate = parser.add_argument_group("sampling")
     rate.add_argument("--min-interval", metavar="S", type=seconds, default=None, help="fastest sampling interval (default 1.0)")
     rate.add_argument("--max-interval", metavar="S", type=seconds, default=None, help="slowest sampling interval (default 5.0)")
@@ -101,6 +82,24 @@ def _configure_logging(args: argparse.Namespace) -> None:
         logger.propagate = False
 
 
+def _raise_descriptor_limit(ceiling: int = 65536) -> None:
+    """Raise the soft limit on open descriptors towards the hard one.
+
+    The agent keeps two files open per thread of every component (up to
+    256 threads each), which a soft limit of 1024 would cut short. Called
+    after the children are spawned, so that they keep the limits they had.
+    """
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = ceiling if hard == resource.RLIM_INFINITY else min(hard, ceiling)
+    if soft != resource.RLIM_INFINITY and soft < target:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+        except (ValueError, OSError) as exc:
+            log.debug("descriptor limit stays %d: %s", soft, exc)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the agent described by ``args`` until SIGINT/SIGTERM; the exit status."""
     # imported here so that `qbfd --help` does not pay for zenoh start-up
@@ -122,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
                 watch=args.watch,
                 exec_=args.exec,
                 topics=args.topic,
+                inputs=args.input,
                 logs=args.log,
                 min_interval=args.min_interval,
                 max_interval=args.max_interval,
@@ -132,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
                 argv = spec.argv
                 if argv is not None:
                     children[name] = spawn(name, argv)
+            _raise_descriptor_limit()
             # the writers of the agent's stdout/stderr are threads: started only
             # now, as the children's pre-exec hook needs a single-threaded fork
             start_agent_outputs()

@@ -16,6 +16,7 @@ the default shown)::
     [components.nav]        # one table per component
     watch = "cmd:nav_node"  # pid:N, name:PROCNAME, cmd:REGEX or pidfile:PATH
     topics = ["rt/nav/**"]  # zenoh keys the component publishes on (msg_rate)
+    inputs = ["rt/scan"]    # zenoh keys the component subscribes to (input_rate)
     log = "/var/log/nav.log"  # a log file it writes (console_rate)
 
     [components.planner]
@@ -24,7 +25,7 @@ the default shown)::
 
 Each component has exactly one of ``watch`` and ``exec``. Flags add to the
 file: ``--watch``/``--exec``/``--log NAME=...`` set that field of component
-NAME, ``--topic NAME=KEY`` adds a topic, ``--robot``, ``--min-interval`` and
+NAME, ``--topic NAME=KEY`` adds a topic and ``--input NAME=KEY`` an input, ``--robot``, ``--min-interval`` and
 ``--max-interval`` replace the file's value. An error names where the bad
 value came from (the file or the flag), the field and the value.
 """
@@ -104,6 +105,8 @@ class ComponentConfig(BaseModel):
     exec: str | list[str] | None = None
     #: zenoh key expressions the component publishes on
     topics: list[KeyExpression] = Field(default_factory=list)
+    #: zenoh key expressions the component subscribes to: its demand
+    inputs: list[KeyExpression] = Field(default_factory=list)
     #: a log file the component writes
     log: str | None = None
 
@@ -251,6 +254,7 @@ def load_config(
     watch: Sequence[tuple[str, str]] = (),
     exec_: Sequence[tuple[str, str]] = (),
     topics: Sequence[tuple[str, str]] = (),
+    inputs: Sequence[tuple[str, str]] = (),
     logs: Sequence[tuple[str, str]] = (),
     min_interval: float | None = None,
     max_interval: float | None = None,
@@ -287,13 +291,14 @@ def load_config(
                 entry.pop("exec", None)  # the flag replaces how the file finds the process
             elif flag == "--exec":
                 entry.pop("watch", None)
-    for name, value in topics:
-        entry = component(name, "--topic", value)
-        existing = entry.setdefault("topics", [])
-        if not isinstance(existing, list):
-            raise ConfigError(f"{default}: components.{name}.topics: expected a list, got {_show(existing)}")
-        origins[("components", name, "topics", str(len(existing)))] = f"--topic {name}={value}"
-        existing.append(value)
+    for flag, field, pairs in (("--topic", "topics", topics), ("--input", "inputs", inputs)):
+        for name, value in pairs:
+            entry = component(name, flag, value)
+            existing = entry.setdefault(field, [])
+            if not isinstance(existing, list):
+                raise ConfigError(f"{default}: components.{name}.{field}: expected a list, got {_show(existing)}")
+            origins[("components", name, field, str(len(existing)))] = f"{flag} {name}={value}"
+            existing.append(value)
     for field, flag, value in (
         ("robot", "--robot", robot),
         ("min_interval", "--min-interval", min_interval),

@@ -110,6 +110,9 @@ class MonitoredComponent:
     log_file: LogFollower | None = None
     messages: EventCounter | None = None
     message_rate: RateReader = field(default_factory=RateReader)
+    #: samples on the keys the component subscribes to (its demand)
+    inputs: EventCounter | None = None
+    input_rate: RateReader = field(default_factory=RateReader)
     console_rate: RateReader = field(default_factory=RateReader)
     bad_hints: EventCounter = field(default_factory=EventCounter)
     seq: int = 0
@@ -220,6 +223,7 @@ class Agent:
             child=child,
             log_file=LogFollower(spec.log, f"component {name}") if spec.log else None,
             messages=EventCounter() if spec.topics else None,
+            inputs=EventCounter() if spec.inputs else None,
         )
 
     # ------------------------------------------------------------ zenoh
@@ -236,9 +240,10 @@ class Agent:
                     hint_key(self.robot, component.name), lambda sample, c=component: self._on_hint(c, sample)
                 )
             )
-            for topic in spec.topics:
-                # the counter itself is the callback: it counts and never decodes
-                component.subscribers.append(session.declare_subscriber(topic, component.messages))
+            for keys, counter in ((spec.topics, component.messages), (spec.inputs, component.inputs)):
+                for key in keys:
+                    # the counter itself is the callback: it counts and never decodes
+                    component.subscribers.append(session.declare_subscriber(key, counter))
         self._token = session.liveliness().declare_token(agent_key(self.robot))
         log.info(
             "robot %s: watching %d component(s): %s",
@@ -318,6 +323,8 @@ class Agent:
             metrics["console_rate"] = component.console_rate.rate(component.console_lines(), elapsed)
         if component.messages is not None:
             metrics["msg_rate"] = component.message_rate.rate(component.messages.count, elapsed)
+        if component.inputs is not None:
+            metrics["input_rate"] = component.input_rate.rate(component.inputs.count, elapsed)
         return alive, metrics
 
     def prime(self) -> None:

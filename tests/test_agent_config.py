@@ -66,6 +66,15 @@ def test_flags_alone_and_flags_over_the_file(tmp_path: Path):
     assert nav.topics == ["rt/nav/**", "rt/odom"]
 
 
+def test_inputs_from_the_file_and_the_flag_add_up(tmp_path: Path):
+    """--input adds to the file's inputs of that component, beside its topics and apart from them."""
+    args = build_parser("agent").parse_args(["agent", "--input", "nav=rt/odom"])
+    config = load_config(write(tmp_path, GOOD.replace('topics = ["rt/nav/**"]', 'topics = ["rt/nav/**"]\ninputs = ["rt/scan"]')), inputs=args.input)
+    nav = config.components["nav"]
+    assert nav.inputs == ["rt/scan", "rt/odom"] and nav.topics == ["rt/nav/**"]
+    assert config.components["planner"].inputs == []
+
+
 @pytest.mark.parametrize(
     ("text", "expected"),
     [
@@ -79,6 +88,8 @@ def test_flags_alone_and_flags_over_the_file(tmp_path: Path):
         ('robot = "r1"\nmin_interval = 9\n[components.a]\nwatch = "pid:1"\n', "min_interval 9.0 is above max_interval 5.0"),
         ('robot = "r1"\nspeed = 2\n[components.a]\nwatch = "pid:1"\n', "speed: unknown field (value 2)"),
         ('robot = "r1"\n[components.a]\nwatch = "pid:1"\ntopics = ["a//b"]\n', "components.a.topics.0: 'a//b' is not a zenoh key expression"),
+        ('robot = "r1"\n[components.a]\nwatch = "pid:1"\ninputs = ["x", "a//b"]\n', "components.a.inputs.1: 'a//b' is not a zenoh key expression"),
+        ('robot = "r1"\n[components.a]\nwatch = "pid:1"\ninputs = "rt/scan"\n', "components.a.inputs: input should be a valid list, got 'rt/scan'"),
         ('robot = "r1"\n[components.a]\nexec = ""\n', "components.a.exec: empty command"),
         ('robot = "r1"\n[floors]\ncpu = -1\n[components.a]\nwatch = "pid:1"\n', "floors.cpu: input should be greater than or equal to 0"),
         ('robot = "r1"\n[components]\n', "no components"),
@@ -149,6 +160,8 @@ def test_flag_errors_name_the_flag():
         load_config(robot="r#1", watch=[("nav", "pid:1")])
     with pytest.raises(ConfigError, match=r"--topic a=a//b: components.a.topics.1: 'a//b' is not a zenoh key"):
         load_config(robot="r1", watch=[("a", "pid:1")], topics=[("a", "x/y"), ("a", "a//b")])
+    with pytest.raises(ConfigError, match=r"--input a=a//b: components.a.inputs.0: 'a//b' is not a zenoh key"):
+        load_config(robot="r1", watch=[("a", "pid:1")], inputs=[("a", "a//b")])
     with pytest.raises(ConfigError, match="configuration file not found"):
         load_config("/nonexistent/agent.toml")
 

@@ -268,21 +268,23 @@ def test_unread_stdout_does_not_stall_the_agent(router: Router, cleanup, tmp_pat
     assert agent.wait_exit() == 0
 
 
-def test_topic_rate_is_counted(router: Router, cleanup):
-    """Samples published at 20 Hz on the component's key read as msg_rate near 20."""
+@pytest.mark.parametrize(
+    ("flag", "metric", "robot"), [("--topic", "msg_rate", "live3"), ("--input", "input_rate", "live3in")]
+)
+def test_topic_and_input_rates_are_counted(router: Router, cleanup, flag: str, metric: str, robot: str):
+    """Samples put at 20 Hz on a key the component publishes on (--topic) or subscribes to (--input) read as its rate near 20."""
     agents, others, closers = cleanup
-    robot = "live3"
     sleeper = subprocess.Popen([sys.executable, "-c", SLEEPER])
     others.append(sleeper)
     observations = router.observations(robot, "driver")
     closers.append(observations.close)
     agent = AgentProcess(
-        router, "--robot", robot, "--watch", f"driver=pid:{sleeper.pid}", "--topic", "driver=live3/scan/**",
+        router, "--robot", robot, "--watch", f"driver=pid:{sleeper.pid}", flag, f"driver={robot}/scan/**",
         "--min-interval", "0.5", "--max-interval", "0.5",
     )
     agents.append(agent)
     observations.wait(lambda items: items, "a first observation (subscriptions declared)")
-    publisher = router.session.declare_publisher("live3/scan/front")
+    publisher = router.session.declare_publisher(f"{robot}/scan/front")
     closers.append(publisher.undeclare)
     started = time.time()
     deadline = time.monotonic() + 15.0
@@ -297,7 +299,7 @@ def test_topic_rate_is_counted(router: Router, cleanup):
         time.sleep(max(0.0, next_put - time.monotonic()))
     else:
         raise AssertionError("no observations while publishing")
-    rates = [o.metrics["msg_rate"] for o in during]
+    rates = [o.metrics[metric] for o in during]
     assert all(14.0 <= rate <= 26.0 for rate in rates), rates
 
 
