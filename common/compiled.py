@@ -7,11 +7,16 @@ A compiled model is plain numbers, so other tools can read it (format
      "states": ["ok", "deadlock", ...],          # states[0] is failure-free
      "prior": [...],                              # belief before the first step
      "transition": [[...], ...],                  # T[i][j] = P(FT_t=j | FT_t-1=i)
-     "observations": [{"name": "cpu", "edges": [...], "cpt": [[...], ...]}]}
+     "observations": [{"name": "cpu", "edges": [...], "cpt": [[...], ...]}],
+     "demand_quiet": {"cpu": [0, 1], "msg_rate": [0, 1]}}  # optional, see below
 
 An observation with edges e_0 < ... < e_{K-2} has K bins: bin 0 is
 (-inf, e_0), bin k is [e_{k-1}, e_k), the last is [e_{K-2}, +inf); a value on
 an edge belongs to the upper bin. ``cpt[i][k] = P(bin k | FT = states[i])``.
+
+``demand_quiet`` lists, per observation, the bins a demand-driven component
+legitimately reads while it has no demand (:mod:`qbfd.common.evidence`): a
+reading in one of them is left out of the evidence then.
 """
 
 from __future__ import annotations
@@ -120,6 +125,8 @@ class CompiledModel:
     observations: tuple[CompiledObservation, ...]
     name: str = ""
     slice_seconds: float = 1.0
+    #: observation name -> bins that say nothing while a demand-driven component has no demand
+    demand_quiet: dict[str, tuple[int, ...]] = field(default_factory=dict)
     _index: dict[str, int] = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -160,6 +167,8 @@ class CompiledModel:
             if o.levels:
                 entry["levels"] = list(o.levels)
             out["observations"].append(entry)
+        if self.demand_quiet:
+            out["demand_quiet"] = {name: list(quiet) for name, quiet in self.demand_quiet.items()}
         return out
 
     def to_json(self, indent: int | None = 2) -> str:
@@ -279,6 +288,21 @@ def _parse_compiled(data: Any, source: str) -> CompiledModel:
             problems.append(f"{where}.levels: expected {cpt.shape[1]} names, got {_short(levels)}")
             levels = []
         observations.append(CompiledObservation(name, edges, cpt, tuple(levels)))
+    quiet_in = data.get("demand_quiet", {})
+    demand_quiet: dict[str, tuple[int, ...]] = {}
+    if not isinstance(quiet_in, dict):
+        problems.append(f"demand_quiet: expected an object, got {_short(quiet_in)}")
+        quiet_in = {}
+    bins_of = {o.name: o.n_bins for o in observations}
+    for name, quiet in quiet_in.items():
+        if name not in bins_of:
+            problems.append(f"demand_quiet.{name}: unknown observation {name!r} (known: {sorted(bins_of)})")
+        elif not (isinstance(quiet, list) and all(type(k) is int and 0 <= k < bins_of[name] for k in quiet)):
+            problems.append(
+                f"demand_quiet.{name}: expected a list of bin indices below {bins_of[name]}, got {_short(quiet)}"
+            )
+        else:
+            demand_quiet[name] = tuple(quiet)
     slice_seconds = data.get("slice_seconds", 1.0)
     if not isinstance(slice_seconds, (int, float)) or not math.isfinite(slice_seconds) or slice_seconds <= 0:
         problems.append(f"slice_seconds: expected a positive number, got {_short(slice_seconds)}")
@@ -293,5 +317,6 @@ def _parse_compiled(data: Any, source: str) -> CompiledModel:
         observations=tuple(observations),
         name=str(data.get("name", "")),
         slice_seconds=float(slice_seconds),
+        demand_quiet=demand_quiet,
     )
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections import deque
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -143,6 +144,17 @@ class RootCauseSpec(_Strict):
         return self
 
 
+class DemandSpec(_Strict):
+    """The ``[demand]`` table: what a demand-driven component says by being silent (see common/evidence.py)."""
+
+    #: Quiet levels: while a demand-driven component has no demand, a reading
+    #: at one of these levels is left out of the evidence (``msg_rate =
+    #: ["zero", "low"]``: no requests, no replies, is no evidence of a
+    #: failure); readings at the other levels (messages flowing, a core busy)
+    #: still count.
+    quiet: dict[Name, list[Name]] = Field(default_factory=dict)
+
+
 class ModelSpec(_Strict):
     """A whole cause-effect model file."""
 
@@ -152,6 +164,7 @@ class ModelSpec(_Strict):
     #: left out uses its level named ``normal``.
     normal: dict[Name, Effect] = Field(default_factory=dict)
     root_causes: dict[Name, RootCauseSpec] = Field(min_length=1)
+    demand: DemandSpec = Field(default_factory=DemandSpec)
 
     @field_validator("observations", "root_causes", mode="before")
     @classmethod
@@ -278,6 +291,13 @@ def _semantic_problems(spec: ModelSpec) -> list[str]:
                 )
             elif abs(sum(row) - 1.0) > ROW_SUM_TOLERANCE:
                 problems.append(f"{where}: sums to {sum(row):.9g}, not 1")
+    for oname, quiet in spec.demand.quiet.items():
+        if oname not in obs:
+            problems.append(f"demand.quiet.{oname}: unknown observation {oname!r} (known: {sorted(obs)})")
+            continue
+        for level in quiet:
+            if level not in obs[oname].levels:
+                problems.append(f"demand.quiet.{oname}: unknown level {level!r} (levels: {obs[oname].levels})")
     params = spec.transition_parameters()
     total = sum(e for e, _ in params.values())
     if total >= 1.0:
@@ -340,7 +360,10 @@ class Baseline:
     failure-free CPT row.
     """
 
-    samples: dict[str, list[float]] = field(default_factory=dict)
+    samples: dict[str, Any] = field(default_factory=dict)
+    #: Keep only the latest this many samples of each observation (None: all),
+    #: for a baseline that keeps adapting after the warm-up.
+    max_samples: int | None = None
 
     def add(self, evidence: Mapping[str, float]) -> None:
         """Record one sample of each observation; a non-finite value is refused."""
@@ -348,7 +371,14 @@ class Baseline:
             value = float(value)
             if not math.isfinite(value):
                 raise ValueError(f"baseline: {name}: non-finite value {value!r}")
-            self.samples.setdefault(name, []).append(value)
+            values = self.samples.get(name)
+            if values is None:
+                values = self.samples[name] = [] if self.max_samples is None else deque(maxlen=self.max_samples)
+            values.append(value)
+
+    def window(self, max_samples: int) -> "Baseline":
+        """A copy that keeps adapting: the latest ``max_samples`` of each observation."""
+        return Baseline({n: deque(v, maxlen=max_samples) for n, v in self.samples.items()}, max_samples)
 
     def value(self, name: str) -> float | None:
         values = self.samples.get(name)
@@ -440,6 +470,7 @@ def _learned_row(name: str, o: ObservationSpec, edges: np.ndarray, baseline: Bas
     values = baseline.samples.get(name) if baseline is not None else None
     if not values:
         return None
+    values = list(values)
     k = len(o.levels)
     counts = np.bincount(np.searchsorted(edges, np.asarray(values), side="right"), minlength=k).astype(float)
     # The noise share is the only smoothing, exactly as in a qualitative row:
@@ -528,6 +559,11 @@ def compile_model(spec: ModelSpec, baseline: Baseline | None = None, source: str
         observations=tuple(observations),
         name=spec.model.name,
         slice_seconds=spec.model.slice,
+        demand_quiet={
+            name: tuple(spec.observations[name].levels.index(lv) for lv in quiet)
+            for name, quiet in spec.demand.quiet.items()
+            if name not in dropped
+        },
     )
     return CompileResult(model, dropped)
 

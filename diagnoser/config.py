@@ -62,6 +62,15 @@ class ServiceSettings(_Strict):
     queue_size: int = Field(default=200_000, ge=100)
     #: Estimates kept per component for ``?history=N`` queries.
     history: int = Field(default=300, ge=1)
+    #: After the warm-up the baseline keeps adapting, slowly: samples taken
+    #: while the component is OK with P(failure) below ``adapt_p_failure``
+    #: join a window of the last ``adapt_window`` samples (the warm-up's
+    #: first), and the model is recompiled from it every ``adapt_every``
+    #: seconds, the belief carried over. Never from an uncertain or failing
+    #: component, so a failure is not learned as normal. 0 turns it off.
+    adapt_every: float = Field(default=60.0, ge=0)
+    adapt_p_failure: float = Field(default=0.02, gt=0, lt=0.5)
+    adapt_window: int = Field(default=1800, ge=10)
 
 
 class ComponentRule(_Strict):

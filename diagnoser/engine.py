@@ -28,7 +28,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Iterable
 
-from qbfd.common.model import WarmUp
+from qbfd.common.evidence import EvidenceDeriver
+from qbfd.common.model import Baseline, WarmUp
 from qbfd.common.schema import Estimate, FleetState, Hint, Observation, RobotState
 from qbfd.diagnoser.config import LoadedConfig, ResolvedRule
 from qbfd.diagnoser.plugins import DiagnosisPlugin, PluginEstimate, create
@@ -68,6 +69,9 @@ class Component:
     not_running_since: float | None = None  # warm-up only: when the process was last seen gone
     last_publish: float = -1e18
     intervals: deque = field(default_factory=lambda: deque(maxlen=20))
+    deriver: EvidenceDeriver | None = None  # derived observations and demand gating (common/evidence.py)
+    adapted: Baseline | None = None  # the baseline that keeps adapting after the warm-up
+    last_adapt: float = 0.0
 
 
 class DiagnosisEngine:
@@ -110,6 +114,8 @@ class DiagnosisEngine:
         comp.last_evidence = now
         evidence = dict(obs.metrics)
         evidence["alive"] = 1.0 if obs.alive else 0.0
+        assert comp.deriver is not None
+        evidence = comp.deriver.derive(now, evidence)
         if comp.plugin is None:
             if comp.error:  # the model could not be compiled: nothing to diagnose with
                 return self._publish(comp, self._warmup_estimate(comp, now, obs))
@@ -123,7 +129,9 @@ class DiagnosisEngine:
                 return self._publish(comp, self._warmup_estimate(comp, now, obs))
         assert comp.plugin is not None
         names = comp.plugin.model.observation_names
-        return self._step(comp, {k: v for k, v in evidence.items() if k in names}, now, obs.seq)
+        estimate = self._step(comp, {k: v for k, v in comp.deriver.gate(evidence).items() if k in names}, now, obs.seq)
+        self._adapt(comp, evidence, estimate, now)
+        return estimate
 
     def tick(self, now: float) -> list[Estimate]:
         """Predict-only steps for components without evidence for a slice; staleness.
@@ -163,6 +171,9 @@ class DiagnosisEngine:
             rule = self.config.rule_for(robot, name)
             comp = Component(robot, name, rule)
             comp.warm = WarmUp(self.settings.warmup, self.settings.warmup_min_samples)
+            loaded = rule.model
+            wanted = loaded.spec.observations if loaded.spec is not None else loaded.compiled.observation_names
+            comp.deriver = EvidenceDeriver(wanted)
             self.components[key] = comp
             log.info("new component %s/%s: model %s, plug-in %s", robot, name, rule.model.source, rule.plugin)
             if not rule.model.needs_baseline:
@@ -172,7 +183,7 @@ class DiagnosisEngine:
     def _start(self, comp: Component, now: float) -> bool:
         """Compile the model (with the learned baseline) and create the plug-in; False if that fails."""
         try:
-            assert comp.warm is not None
+            assert comp.warm is not None and comp.deriver is not None
             result = comp.rule.model.compile(comp.warm.baseline if comp.rule.model.needs_baseline else None)
             plugin = create(comp.rule.plugin, result.model, comp.rule.settings)
         except Exception as exc:  # a model that does not fit this component: ERROR, never stuck in warm-up
@@ -182,8 +193,38 @@ class DiagnosisEngine:
         for name, why in result.dropped.items():
             log.warning("%s/%s: observation %r left out of the model: %s", comp.robot, comp.name, name, why)
         comp.plugin = plugin
+        comp.deriver.use_model(result.model)
         comp.last_step = now
+        if comp.rule.model.needs_baseline and self.settings.adapt_every > 0:
+            comp.adapted = comp.warm.baseline.window(self.settings.adapt_window)
+            comp.last_adapt = now
         return True
+
+    def _adapt(self, comp: Component, evidence: dict[str, float], estimate: Estimate, now: float) -> None:
+        """Let the baseline follow slow changes of normal operation while the component is confidently OK."""
+        if comp.adapted is None or comp.plugin is None:
+            return
+        if estimate.level != "OK" or estimate.p_failure >= self.settings.adapt_p_failure or evidence.get("alive") == 0.0:
+            return
+        comp.adapted.add({k: v for k, v in evidence.items() if k != "alive"})
+        if now - comp.last_adapt < self.settings.adapt_every:
+            return
+        comp.last_adapt = now
+        try:
+            snapshot = comp.plugin.snapshot()
+        except NotImplementedError:
+            comp.adapted = None  # a plug-in that cannot carry its belief over keeps its first model
+            return
+        try:
+            result = comp.rule.model.compile(comp.adapted)
+            plugin = create(comp.rule.plugin, result.model, comp.rule.settings)
+            plugin.restore(snapshot)
+        except Exception as exc:  # the adapted baseline does not fit: keep the model in use
+            log.warning("%s/%s: baseline not adapted: %s", comp.robot, comp.name, exc)
+            return
+        assert comp.deriver is not None
+        comp.plugin = plugin
+        comp.deriver.use_model(result.model)
 
     def _step(self, comp: Component, evidence: dict[str, float] | None, now: float, seq: int | None) -> Estimate:
         assert comp.plugin is not None

@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping
 
 from qbfd.common.compiled import CompiledModel
 from qbfd.common.errors import TraceError
+from qbfd.common.evidence import EvidenceDeriver
 from qbfd.common.model import LoadedModel, WarmUp
 from qbfd.diagnoser.dbn import decide
 
@@ -159,10 +160,15 @@ def replay(
         )
     warm = WarmUp(warmup, WARMUP_MIN_SAMPLES)
     baseline = warm.baseline
+    # derived observations and demand gating, exactly as the live diagnoser does
+    deriver = EvidenceDeriver(known)
+    if method is not None:
+        deriver.use_model(method.model)
     seen = False
     prior_model: CompiledModel | None = None
     for t, evidence in steps:
         seen = True
+        evidence = deriver.derive(t, evidence)
         if method is None:
             if not warm.done(t):
                 # the slice that completes the warm-up is the first one filtered
@@ -178,6 +184,8 @@ def replay(
             for name, why in result.dropped.items():
                 notify(f"observation {name!r} left out of the model: {why}")
             method = create(plugin, result.model, settings)
+            deriver.use_model(result.model)
+        evidence = deriver.gate(evidence)
         dt = slice_seconds if slice_seconds is not None else method.model.slice_seconds
         est = method.step(evidence or None, dt)
         yield {

@@ -1,6 +1,6 @@
 """The paper's evaluation (section IV): every method over the disturbance grid.
 
-For each run (a synthetic trace of :mod:`qbfd.sim.traces`) the built-in generic
+For each run (a synthetic trace of :mod:`qbfd.sim.traces`) the built-in paper
 model learns its baseline from the run's undisturbed warm-up, exactly as the
 live diagnoser would, and is then fixed: the disturbance is measurement
 trouble the model was not built for. For every cell (mu, v) of the grid the
@@ -95,13 +95,13 @@ def score(truth: Sequence[str], diagnosis: Sequence[str], detection: Sequence[st
 
 
 def prepare_run(levels_by_config: list[dict], settings: TraceSettings, seed: int, index: int) -> Run:
-    """Generate run ``index`` and compile the generic model from its clean warm-up."""
+    """Generate run ``index`` and compile the paper model from its clean warm-up."""
     levels = levels_by_config[index % len(levels_by_config)]
     trace = generate_run(levels, settings, seed=seed * 1000 + index)
     baseline = Baseline()
     for i in range(trace.warmup):
         baseline.add(trace.evidence(i))
-    result = compile_model(load_builtin("generic"), baseline)
+    result = compile_model(load_builtin("paper"), baseline)
     return Run(trace, result.model)
 
 

@@ -553,7 +553,7 @@ def test_keyword_edge_cases_never_crash(tmp_path, old, new):
         close(o.cpt.sum(axis=1), np.ones(len(result.model.states)))
 
 
-# --------------------------------------------------------- built-in generic
+# ----------------------------------------------------- built-in paper model
 def normal_baseline(cpu=(18.0, 22.0), msg=(9.5, 10.5), console=(0.8, 1.2), n=30) -> Baseline:
     rng = np.random.default_rng(7)
     b = Baseline()
@@ -579,18 +579,18 @@ def likelihood(m: CompiledModel, reading: dict[str, float]) -> np.ndarray:
     return p
 
 
-def test_generic_model_loads_with_expected_states_and_observations():
-    """The built-in generic model declares ok, deadlock, endless_loop, crash and six observations."""
-    spec = load_builtin()
+def test_paper_model_loads_with_expected_states_and_observations():
+    """The built-in paper model declares ok, deadlock, endless_loop, crash and six observations."""
+    spec = load_builtin("paper")
     assert spec.states == ("ok", "deadlock", "endless_loop", "crash")
     assert tuple(spec.observations) == ("cpu", "memory", "threads", "msg_rate", "console_rate", "alive")
     assert set(spec.needs_baseline) == {"cpu", "memory", "threads", "msg_rate", "console_rate"}
-    assert load_any("generic").spec == spec
+    assert load_any("paper").spec == spec
 
 
-def test_generic_model_edges_and_rows_for_a_busy_component():
+def test_paper_model_edges_and_rows_for_a_busy_component():
     """With cpu around 20 % the cpu edges are 0.25, 0.6, 2 × 20 = [5, 12, 40] and the rows follow the rules."""
-    m = compile_model(load_builtin(), normal_baseline()).model
+    m = compile_model(load_builtin("paper"), normal_baseline()).model
     assert m.observation_names == ("cpu", "memory", "threads", "msg_rate", "console_rate", "alive")
     cpu = m.observation("cpu")
     # the median lies in [18, 22]: edges within [4.5, 5.5], [10.8, 13.2], [36, 44], all inside the clip bounds
@@ -607,9 +607,9 @@ def test_generic_model_edges_and_rows_for_a_busy_component():
     close(m.transition[1], [0.01652854617838251, 1 - 0.01652854617838251, 0.0, 0.0])
 
 
-def test_generic_model_distinguishes_the_three_failures():
+def test_paper_model_distinguishes_the_three_failures():
     """Deadlock, endless-loop and crash readings are each most likely under their own cause."""
-    m = compile_model(load_builtin(), normal_baseline()).model
+    m = compile_model(load_builtin("paper"), normal_baseline()).model
     normal = {"cpu": 20.0, "memory": 51e6, "threads": 8.0, "msg_rate": 10.0, "console_rate": 1.0, "alive": 1.0}
     p = likelihood(m, normal)
     assert int(np.argmax(p)) == 0
@@ -628,10 +628,10 @@ def test_generic_model_distinguishes_the_three_failures():
     assert int(np.argmax(p)) == 3
 
 
-def test_generic_model_idle_component_does_not_look_deadlocked():
+def test_paper_model_idle_component_does_not_look_deadlocked():
     """An idle component's learned rows put its quiet readings in ok nearly as strongly as in deadlock."""
     b = normal_baseline(cpu=(0.0, 0.3), msg=(0.0, 0.0), console=(0.0, 0.0))
-    m = compile_model(load_builtin(), b).model
+    m = compile_model(load_builtin("paper"), b).model
     # cpu baseline raised to 1 -> edges [0.25, 0.6, 2] clipped up to min_edges [0.5, 1, 30]
     close(m.observation("cpu").edges, [0.5, 1.0, 30.0])
     # msg_rate baseline 0 raised to 0.1 -> [0.015, 0.06, 0.2] clipped up to [0.05, 0.1, 0.2]
@@ -642,12 +642,12 @@ def test_generic_model_idle_component_does_not_look_deadlocked():
     assert p[1] / p[0] < 1.0
 
 
-def test_generic_model_idle_component_stays_ok_over_time():
+def test_paper_model_idle_component_stays_ok_over_time():
     """After the default 30-sample warm-up, two minutes of idle readings are still diagnosed as ok."""
     from qbfd.diagnoser.dbn import QbfdFilter
 
     b = normal_baseline(cpu=(0.0, 0.3), msg=(0.0, 0.0), console=(0.0, 0.0))
-    f = QbfdFilter(compile_model(load_builtin(), b).model)
+    f = QbfdFilter(compile_model(load_builtin("paper"), b).model)
     idle = {"cpu": 0.1, "memory": 51e6, "threads": 8.0, "msg_rate": 0.0, "console_rate": 0.0, "alive": 1.0}
     for _ in range(120):
         decision = f.step(idle)

@@ -1,0 +1,251 @@
+"""From an agent's raw metrics to the evidence a model reads: derived observations and demand.
+
+Pure: plain dicts in, plain dicts out, one :class:`EvidenceDeriver` per
+component (it keeps the short history a trend needs). The live diagnoser,
+``qbfd replay`` and the evaluations all go through it, so a model sees the
+same evidence wherever it runs.
+
+Why this exists: from CPU, messages and console lines alone, a server
+waiting for work and a server that cannot work look the same (no messages,
+no CPU). What tells them apart is *demand*: work that arrives or waits
+(messages on the component's inputs, bytes unread in its sockets,
+connections not yet accepted). A component is **demand-driven** when the
+agent measures a demand for it (``--input`` given, or a listening socket).
+For such a component:
+
+- ``stall`` is derived: 1 when demand waits or arrives and the component
+  shows no progress at all over the interval (nothing read, written,
+  published or logged), 0 when demand is met with progress, absent without
+  demand (an idle component is neither stalled nor not);
+- while there is no demand, a reading at one of the model's *quiet* levels
+  (``[demand.quiet]``: no messages, no console lines, few voluntary
+  switches, little CPU) is left out of the evidence: silence without demand
+  is no evidence of a failure. Readings at other levels still count:
+  messages that flow say "working", a busy core says "spinning".
+
+A component with no demand measured (a periodic producer: a driver, a timer)
+is left as it is: its silence is evidence, as before.
+
+Other derived observations: ``blocked`` (share of threads that wait on a
+lock, a timer or the disk, or are stopped: no thread free to take work) and
+``growth`` (the steepest steady relative growth of memory, threads or
+descriptors, per minute, over the last minutes: a leak).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable, Mapping
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from qbfd.common.compiled import CompiledModel
+
+__all__ = [
+    "AGENT_METRICS",
+    "DEMAND_METRICS",
+    "DERIVED",
+    "PROGRESS_METRICS",
+    "EvidenceDeriver",
+    "demand_driven",
+    "demand_present",
+    "known_observation",
+]
+
+#: Every metric the built-in agent can send (agent/README.md), and ``alive``.
+AGENT_METRICS = frozenset(
+    {
+        "alive",
+        "cpu",
+        "memory",
+        "threads",
+        "fds",
+        "page_fault_rate",
+        "read_bytes_rate",
+        "write_bytes_rate",
+        "msg_rate",
+        "console_rate",
+        "ctx_voluntary_rate",
+        "ctx_involuntary_rate",
+        "threads_running",
+        "threads_event_wait",
+        "threads_lock_wait",
+        "threads_timer_sleep",
+        "threads_disk_wait",
+        "threads_stopped",
+        "input_rate",
+        "socket_pending_bytes",
+        "socket_connections",
+        "listen_backlog",
+        "listen_sockets",
+    }
+)
+
+#: Work arriving or waiting.
+DEMAND_METRICS = ("input_rate", "socket_pending_bytes", "listen_backlog")
+#: Any of these above zero over an interval is progress: the outputs the user
+#: named (``--topic``, ``--log``, ``--exec`` pipes) where there are any, else
+#: bytes read or written. Not both: a zenoh component's session keeps reading
+#: and writing its socket (keep-alives, the very inputs it no longer handles)
+#: while the component itself is stuck.
+OUTPUT_METRICS = ("msg_rate", "console_rate")
+IO_METRICS = ("write_bytes_rate", "read_bytes_rate")
+PROGRESS_METRICS = OUTPUT_METRICS + IO_METRICS
+#: Thread states in which no thread is free to take new work.
+BLOCKED_STATES = ("threads_lock_wait", "threads_timer_sleep", "threads_disk_wait", "threads_stopped")
+#: Levels whose growth is a leak.
+GROWING_METRICS = ("memory", "threads", "fds")
+
+#: Derived observations: name -> what it means (for ``qbfd model check`` and docs).
+DERIVED = {
+    "stall": "1 when demand waits or arrives without any progress, 0 when it is met; absent without demand",
+    "blocked": "share of threads waiting on a lock, a timer or the disk, or stopped",
+    "growth": "steepest steady relative growth of memory, threads or fds, per minute, over the trend window",
+}
+
+# below this a rate is zero: one event in a 5 s interval is 0.2/s, so this is
+# only rounding, never a real event
+_ZERO = 1e-9
+
+
+def known_observation(name: str) -> bool:
+    """Is ``name`` something the built-in agent sends or the diagnoser derives?"""
+    return name in AGENT_METRICS or name in DERIVED
+
+
+def demand_driven(evidence: Mapping[str, float]) -> bool:
+    """Does the agent measure a demand for this component?
+
+    It does for a component given ``--input`` (``input_rate`` is sent only
+    then) and for a process with a listening TCP socket (a server); a
+    component that only connects out (a zenoh client, a periodic producer)
+    has no demand to measure.
+    """
+    return "input_rate" in evidence or evidence.get("listen_sockets", 0.0) > 0
+
+
+def demand_present(evidence: Mapping[str, float]) -> bool:
+    """Is work arriving or waiting in this interval?"""
+    return any(evidence.get(name, 0.0) > _ZERO for name in DEMAND_METRICS)
+
+
+class _Trend:
+    """Relative growth per minute of one level over a window, if it grew steadily.
+
+    Steadily: at least 3/4 of the steps between samples did not go down (a
+    leak only ever grows; a working set that breathes goes up and down), and
+    the least-squares slopes of all three thirds of the window are positive;
+    the smallest counts. Needs half the window of history.
+    """
+
+    __slots__ = ("window", "points")
+
+    def __init__(self, window: float):
+        self.window = window
+        self.points: deque[tuple[float, float]] = deque()
+
+    def add(self, t: float, value: float) -> float | None:
+        points = self.points
+        if points and t <= points[-1][0]:
+            points.clear()  # time went back (a restarted trace): start again
+        points.append((t, value))
+        while points and t - points[0][0] > self.window:
+            points.popleft()
+        if len(points) < 9 or t - points[0][0] < self.window / 2:
+            return None
+        listed = list(points)
+        steps = [b[1] - a[1] for a, b in zip(listed, listed[1:])]
+        if sum(1 for s in steps if s >= 0) < 0.75 * len(steps):
+            return 0.0
+        third = len(listed) // 3
+        # every third must grow: a one-off job shorter than a third that grew
+        # the working set once lifts two thirds at most, a leak lifts all
+        parts = (listed[:third], listed[third : 2 * third], listed[2 * third :])
+        return max(0.0, min(_relative_slope(part) for part in parts))
+
+
+def _relative_slope(points: list[tuple[float, float]]) -> float:
+    """Least-squares slope of ``points`` per minute, relative to their mean (0 if it is not positive)."""
+    n = len(points)
+    mean_t = sum(p[0] for p in points) / n
+    mean_v = sum(p[1] for p in points) / n
+    var_t = sum((p[0] - mean_t) ** 2 for p in points)
+    if var_t <= 0 or mean_v <= 0:
+        return 0.0
+    slope = sum((p[0] - mean_t) * (p[1] - mean_v) for p in points) / var_t
+    return max(0.0, slope * 60.0 / mean_v)
+
+
+class EvidenceDeriver:
+    """The evidence of one component, sample after sample.
+
+    Parameters
+    ----------
+    wanted:
+        Observation names the component's model reads; only the derived ones
+        among them are computed.
+    quiet:
+        name -> the bins (indices) of its quiet levels, left out without demand.
+    bins:
+        name -> function giving the bin of a value, for ``quiet``.
+    trend_window:
+        Seconds of history of the growth trend.
+    """
+
+    def __init__(
+        self,
+        wanted: Iterable[str],
+        quiet: Mapping[str, frozenset[int]] | None = None,
+        bins: Mapping[str, object] | None = None,
+        trend_window: float = 120.0,
+    ):
+        wanted = set(wanted)
+        self.derive_stall = "stall" in wanted
+        self.derive_blocked = "blocked" in wanted
+        self.trends = {m: _Trend(trend_window) for m in GROWING_METRICS} if "growth" in wanted else {}
+        self.quiet = dict(quiet or {})
+        self.bins = dict(bins or {})
+
+    def use_model(self, model: "CompiledModel") -> None:
+        """Take the quiet levels ``model`` declares (its ``demand_quiet``), binned by its edges."""
+        self.quiet = {name: frozenset(bins) for name, bins in model.demand_quiet.items()}
+        self.bins = {name: model.observation(name).bin for name in model.demand_quiet}
+
+    def derive(self, t: float, evidence: Mapping[str, float]) -> dict[str, float]:
+        """``evidence`` with the derived observations added (what warm-up learns from)."""
+        out = dict(evidence)
+        if evidence.get("alive", 1.0) == 0.0:
+            for trend in self.trends.values():
+                trend.points.clear()  # a restarted process starts a new history
+            return out
+        if self.derive_stall and demand_driven(evidence) and demand_present(evidence):
+            measured = [evidence[m] for m in OUTPUT_METRICS if m in evidence]
+            if not measured:
+                measured = [evidence[m] for m in IO_METRICS if m in evidence]
+            if measured:
+                out["stall"] = 0.0 if any(v > _ZERO for v in measured) else 1.0
+        if self.derive_blocked and "threads_lock_wait" in evidence:
+            out["blocked"] = min(1.0, sum(evidence.get(m, 0.0) for m in BLOCKED_STATES))
+        if self.trends:
+            growth = None
+            for name, trend in self.trends.items():
+                value = evidence.get(name)
+                if value is not None and math.isfinite(value):
+                    g = trend.add(t, value)
+                    if g is not None:
+                        growth = g if growth is None else max(growth, g)
+            if growth is not None:
+                out["growth"] = growth
+        return out
+
+    def gate(self, evidence: Mapping[str, float]) -> dict[str, float]:
+        """Leave out the quiet readings of a demand-driven component that has no demand."""
+        if not self.quiet or not demand_driven(evidence) or demand_present(evidence):
+            return dict(evidence)
+        quiet, bins = self.quiet, self.bins
+        return {
+            name: value
+            for name, value in evidence.items()
+            if name not in quiet or bins[name](value) not in quiet[name]  # type: ignore[operator]
+        }
