@@ -2,9 +2,11 @@
 
 ::
 
-    python -m qbfd.agent.bench [--processes 20] [--rounds 300]
+    python -m qbfd.agent.bench [--processes 20] [--threads 4] [--rounds 300]
 
-Starts ``--processes`` sleeping processes and, round after round, samples
+Starts ``--processes`` sleeping processes (each with ``--threads`` threads
+asleep and a loopback TCP listener, like a small server) and, round after
+round, samples
 every one of them with each method in turn, so that all methods share the
 same machine noise. CPU time is the process's own (``time.process_time``:
 user + system of every thread, zenoh's included), reported per
@@ -14,12 +16,18 @@ percentiles:
 ``psutil oneshot``   the baseline of the project's measurements: cpu_percent,
                      memory_info, num_threads, num_fds, num_ctx_switches,
                      io_counters, in one ``oneshot()``
-``agent /proc``      :meth:`ProcessWatch.sample`: the agent's reads and rates
+``agent /proc, before`` :meth:`ProcessWatch.sample` without the wait evidence
+                     (``wait_evidence=False``): what a sample cost before it
+``agent /proc``      :meth:`ProcessWatch.sample`: the agent's reads and rates,
+                     with the threads' states, context switches and sockets
 ``agent, no put``    :meth:`Agent.sample` with a put that does nothing
 ``agent sample``     :meth:`Agent.sample`: the above, the rate policy, a
                      validated Observation, msgpack, and a DROP put through
                      a client session to a router (in another process) with
                      a subscriber: the real path
+
+followed by the ratios of the medians of per-round ratios: the wait
+evidence's share (with / without) and each against psutil.
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ from qbfd.agent.procfs import Procfs
 from qbfd.agent.sampler import ProcessWatch
 from qbfd.agent.selector import Selector, resolve
 from qbfd.agent.service import Agent
+from qbfd.agent.sockets import TcpTables
 from qbfd.common.transport import free_tcp_port, open_session
 
 
@@ -55,6 +64,17 @@ with open_session("router", connect=[], listen=[sys.argv[1]]) as router:
     time.sleep(0.5)  # let the last observations in flight arrive
     print(count[0], flush=True)
     subscriber.undeclare()
+"""
+
+
+_SLEEPER = """
+import socket, sys, threading, time
+listener = socket.socket()
+listener.bind(("127.0.0.1", 0))
+listener.listen()
+for _ in range(int(sys.argv[1]) - 1):
+    threading.Thread(target=time.sleep, args=(600,), daemon=True).start()
+time.sleep(600)
 """
 
 
@@ -84,11 +104,15 @@ def _percentiles(values: list[float]) -> tuple[float, float, float]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m qbfd.agent.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--processes", type=int, default=20, help="sleeping processes sampled per round")
+    parser.add_argument("--threads", type=int, default=4, help="threads per sleeping process")
     parser.add_argument("--rounds", type=int, default=300, help="rounds per method")
     args = parser.parse_args(argv)
+    for flag, value in (("--processes", args.processes), ("--threads", args.threads), ("--rounds", args.rounds)):
+        if value < 1:
+            parser.error(f"{flag} must be at least 1, got {value}")
 
     sleepers = [
-        subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"]) for _ in range(args.processes)
+        subprocess.Popen([sys.executable, "-c", _SLEEPER, str(args.threads)]) for _ in range(args.processes)
     ]
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     # the router (and its subscriber) run in a process of their own, so that
@@ -101,10 +125,22 @@ def main(argv: list[str] | None = None) -> int:
         router.stdout.readline()  # "ready"
         with open_session("client", connect=[endpoint]) as session:
             procfs = Procfs()
-            watches = [
-                ProcessWatch(f"c{i}", (lambda s=Selector.parse(f"pid:{p.pid}"): resolve(s, procfs)), procfs)
-                for i, p in enumerate(sleepers)
-            ]
+            # every sleeper runs all its threads before it is sampled
+            deadline = time.monotonic() + 30
+            while any(procfs.stat(p.pid).threads < args.threads for p in sleepers) and time.monotonic() < deadline:
+                time.sleep(0.05)
+
+            def watches_of(wait_evidence: bool) -> list[ProcessWatch]:
+                tables = TcpTables()  # shared by one method's watches, as in an agent
+                return [
+                    ProcessWatch(
+                        f"c{i}", (lambda s=Selector.parse(f"pid:{p.pid}"): resolve(s, procfs)), procfs,
+                        wait_evidence=wait_evidence, tcp_tables=tables,
+                    )
+                    for i, p in enumerate(sleepers)
+                ]
+
+            watches, watches_before = watches_of(True), watches_of(False)
             config = AgentConfig.model_validate(
                 {
                     "robot": "bench",
@@ -117,10 +153,13 @@ def main(argv: list[str] | None = None) -> int:
             processes = [psutil.Process(p.pid) for p in sleepers]
             _psutil_baseline(processes)  # first cpu_percent() call only primes
 
-            def agent_proc() -> None:
-                now = time.monotonic()
-                for watch in watches:
-                    watch.sample(now)
+            def proc_sampler(group: list[ProcessWatch]):
+                def sample_all() -> None:
+                    now = time.monotonic()
+                    for watch in group:
+                        watch.sample(now)
+
+                return sample_all
 
             # the same agent with a put that does nothing: what zenoh's share is
             quiet = Agent(config, session)
@@ -140,10 +179,13 @@ def main(argv: list[str] | None = None) -> int:
 
             methods = {
                 "psutil oneshot": lambda: _psutil_baseline(processes),
-                "agent /proc": agent_proc,
+                "agent /proc, before": proc_sampler(watches_before),
+                "agent /proc": proc_sampler(watches),
                 "agent, no put": agent_sample_unpublished,
                 "agent sample": agent_sample,
             }
+            for method in methods.values():
+                method()  # opens the files, lists threads and sockets: start-up, not a sample
             costs: dict[str, list[float]] = {name: [] for name in methods}
             for _ in range(args.rounds):
                 for name, method in methods.items():
@@ -151,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
                     method()
                     costs[name].append((time.process_time() - start) / args.processes * 1e6)
             agent.close()
+            for watch in watches + watches_before:
+                watch.close()
             for component in quiet.components:
                 component.publisher = None
             quiet.close()
@@ -162,11 +206,24 @@ def main(argv: list[str] | None = None) -> int:
         for sleeper in sleepers:
             sleeper.kill()
             sleeper.wait()
-    print(f"CPU per component-sample, µs ({args.processes} processes x {args.rounds} rounds, median [p10, p90]):")
+    print(
+        f"CPU per component-sample, µs ({args.processes} processes of {args.threads} threads"
+        f" x {args.rounds} rounds, median [p10, p90]):"
+    )
     for name, values in costs.items():
         low, median, high = _percentiles(values)
-        print(f"  {name:<16} {median:7.1f}  [{low:.1f}, {high:.1f}]")
+        print(f"  {name:<21} {median:7.1f}  [{low:.1f}, {high:.1f}]")
     print(f"  (observations received through the router: {received})")
+    print("Ratios, median of the per-round ratios [p10, p90]:")
+    for top, bottom in (
+        ("agent /proc", "agent /proc, before"),
+        ("agent /proc", "psutil oneshot"),
+        ("agent /proc, before", "psutil oneshot"),
+        ("agent sample", "psutil oneshot"),
+    ):
+        ratios = [a / b for a, b in zip(costs[top], costs[bottom]) if b > 0]
+        low, median, high = _percentiles(ratios)
+        print(f"  {top + ' / ' + bottom:<40} {median:5.2f}  [{low:.2f}, {high:.2f}]")
     return 0
 
 

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 from qbfd.agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, ProcStat
 from qbfd.agent.selector import Resolution
-from qbfd.agent.sockets import SocketFiles, SocketTotals, socket_metrics
+from qbfd.agent.sockets import SocketFiles, SocketTotals, TcpTables, socket_metrics
 from qbfd.agent.threads import CATEGORIES, ThreadFiles, ThreadSample, switch_rates, thread_shares
 
 __all__ = ["PROCESS_METRICS", "ProcessWatch", "Reading", "Unreadable", "rates"]
@@ -155,6 +155,9 @@ class ProcessWatch:
         and the TCP sockets too; off, a sample costs what it did without them.
     machine:
         The architecture whose system call numbers to use (``os.uname().machine``).
+    tcp_tables:
+        The TCP tables shared by the watches of one agent (one reading
+        serves every process of a network namespace sampled together).
     """
 
     def __init__(
@@ -165,12 +168,14 @@ class ProcessWatch:
         *,
         wait_evidence: bool = True,
         machine: str | None = None,
+        tcp_tables: TcpTables | None = None,
     ) -> None:
         self.component = component
         self._find = find
         self._procfs = procfs
         self._wait_evidence = wait_evidence
         self._machine = machine
+        self._tcp_tables = tcp_tables if tcp_tables is not None else TcpTables()
         self._files: ProcessFiles | None = None
         self._threads: ThreadFiles | None = None
         self._sockets: SocketFiles | None = None
@@ -210,7 +215,7 @@ class ProcessWatch:
             raise Unreadable(f"pid {oldest.pid} cannot be read ({exc.strerror or exc})") from None
         if self._wait_evidence:
             self._threads = ThreadFiles(self._procfs.path(oldest.pid, "task"), self._machine)
-            self._sockets = SocketFiles(f"{self._procfs.root}/{oldest.pid}")
+            self._sockets = SocketFiles(f"{self._procfs.root}/{oldest.pid}", self._tcp_tables)
         self.pid = oldest.pid
         self._start_ticks = oldest.start_ticks
         log.info("component %s: watching pid %d (%s)", self.component, oldest.pid, oldest.comm)
@@ -268,7 +273,7 @@ class ProcessWatch:
         fds = self._files.fds()
         io = self._files.io()
         threads = self._threads.sample(stat.threads) if self._threads is not None else None
-        sockets = self._sockets.sample(fds) if self._sockets is not None else None
+        sockets = self._sockets.sample(fds, now) if self._sockets is not None else None
         if io is None:
             return Reading(now, stat, pages, fds, None, None, threads, sockets)
         return Reading(now, stat, pages, fds, io.read_chars, io.write_chars, threads, sockets)

@@ -34,6 +34,7 @@ from qbfd.agent.counters import EventCounter, RateReader
 from qbfd.agent.procfs import ProcessGone, Procfs
 from qbfd.agent.rate import RatePolicy, SamplingRate
 from qbfd.agent.sampler import ProcessWatch, Unreadable
+from qbfd.agent.sockets import TcpTables
 from qbfd.agent.selector import Resolution, Selector, own_lineage, resolve
 from qbfd.agent.supervisor import Child
 from qbfd.common.errors import DecodeError
@@ -201,6 +202,9 @@ class Agent:
         # (deque append/popleft are atomic)
         self._hints: collections.deque[tuple[MonitoredComponent, Hint]] = collections.deque()
         self._token: zenoh.LivelinessToken | None = None
+        # one reading of a network namespace's TCP tables serves every
+        # component in it due in the same pass of the loop
+        self._tcp_tables = TcpTables()
         exclude = own_lineage(self._procfs)
         policy = config.rate_policy()
         self.components: list[MonitoredComponent] = []
@@ -218,7 +222,7 @@ class Agent:
             find = _finder(spec.selector, self._procfs, exclude)
         return MonitoredComponent(
             name=name,
-            watch=ProcessWatch(name, find, self._procfs),
+            watch=ProcessWatch(name, find, self._procfs, tcp_tables=self._tcp_tables),
             rate=SamplingRate(policy),
             child=child,
             log_file=LogFollower(spec.log, f"component {name}") if spec.log else None,

@@ -13,7 +13,12 @@ process's own sockets (``readlink`` of ``/proc/<pid>/fd/*`` reads
 
 Listing the descriptors costs a readlink each, so the inode set is taken
 again only when the number of descriptors changes or every
-:data:`_REFRESH_EVERY` samples. Parsing is pure; :class:`SocketFiles` reads.
+:data:`_REFRESH_EVERY` samples. Reading a table costs far more: the kernel
+walks its whole socket hash to produce it (~0.6 ms per table on this
+machine, however few sockets there are; netlink sock_diag dumps cost the
+same), so one reading of a namespace's tables serves every component in it
+sampled within :data:`TABLE_MAX_AGE` s (:class:`TcpTables`). Parsing is
+pure; :class:`SocketFiles` reads.
 """
 
 from __future__ import annotations
@@ -23,13 +28,25 @@ import os
 from collections.abc import Collection
 from dataclasses import dataclass
 
-__all__ = ["SocketFiles", "SocketTotals", "parse_socket_link", "parse_tcp_table", "socket_metrics"]
+__all__ = [
+    "TABLE_MAX_AGE",
+    "SocketFiles",
+    "SocketTotals",
+    "TcpTables",
+    "parse_socket_link",
+    "parse_tcp_rows",
+    "parse_tcp_table",
+    "socket_metrics",
+]
 
 # the st column of /proc/net/tcp (include/net/tcp_states.h)
 _ESTABLISHED = b"01"
 _LISTEN = b"0A"
 _REFRESH_EVERY = 10
 _CHUNK = 65536
+#: seconds for which one reading of a namespace's TCP tables serves every
+#: process in it: the components due in one pass of the agent's loop
+TABLE_MAX_AGE = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,13 +77,14 @@ def parse_socket_link(target: str) -> int | None:
     return None
 
 
-def parse_tcp_table(data: bytes, inodes: Collection[int]) -> SocketTotals:
-    """Totals over the rows of a ``/proc/<pid>/net/tcp`` (or tcp6) table whose inode is in ``inodes``.
+def parse_tcp_rows(data: bytes) -> dict[int, tuple[bool, int]]:
+    """The ESTABLISHED and LISTEN rows of a ``/proc/<pid>/net/tcp`` (or tcp6) table: inode -> (listening, rx_queue).
 
     Columns: sl, local, remote, st, tx_queue:rx_queue, tr:when, retrnsmt,
-    uid, timeout, inode, ... (the first line is the header).
+    uid, timeout, inode, ... (the first line is the header). Rows of inode
+    0 (connections not accepted yet, sockets closing) belong to no process.
     """
-    pending = connections = backlog = 0
+    rows: dict[int, tuple[bool, int]] = {}
     for line in data.splitlines()[1:]:
         fields = line.split(None, 10)
         if len(fields) < 10:
@@ -74,19 +92,52 @@ def parse_tcp_table(data: bytes, inodes: Collection[int]) -> SocketTotals:
         state = fields[3]
         if state != _ESTABLISHED and state != _LISTEN:
             continue
-        if int(fields[9]) not in inodes:
+        inode = int(fields[9])
+        if inode:
+            rows[inode] = (state == _LISTEN, int(fields[4].partition(b":")[2], 16))
+    return rows
+
+
+def totals_of(rows: dict[int, tuple[bool, int]], inodes: Collection[int]) -> SocketTotals:
+    """Totals over the ``rows`` of the sockets ``inodes``."""
+    pending = connections = backlog = 0
+    for inode in inodes:
+        row = rows.get(inode)
+        if row is None:
             continue
-        rx_queue = int(fields[4].partition(b":")[2], 16)
-        if state == _ESTABLISHED:
+        listening, rx_queue = row
+        if listening:
+            backlog += rx_queue
+        else:
             pending += rx_queue
             connections += 1
-        else:
-            backlog += rx_queue
     return SocketTotals(pending, connections, backlog)
 
 
-def _add(a: SocketTotals, b: SocketTotals) -> SocketTotals:
-    return SocketTotals(a.pending_bytes + b.pending_bytes, a.connections + b.connections, a.listen_backlog + b.listen_backlog)
+def parse_tcp_table(data: bytes, inodes: Collection[int]) -> SocketTotals:
+    """Totals over the rows of a table whose inode is in ``inodes``."""
+    return totals_of(parse_tcp_rows(data), inodes)
+
+
+class TcpTables:
+    """The TCP rows of each network namespace, read at most once per :data:`TABLE_MAX_AGE` s.
+
+    Shared by the watches of one agent: a namespace's tables list every
+    socket in it, whichever process's ``/proc/<pid>/net`` they were read from.
+    """
+
+    def __init__(self, max_age: float = TABLE_MAX_AGE) -> None:
+        self.max_age = max_age
+        self._rows: dict[object, tuple[float, dict[int, tuple[bool, int]]]] = {}
+
+    def fresh(self, namespace: object, now: float) -> dict[int, tuple[bool, int]] | None:
+        entry = self._rows.get(namespace)
+        if entry is None or not 0 <= now - entry[0] <= self.max_age:
+            return None
+        return entry[1]
+
+    def store(self, namespace: object, now: float, rows: dict[int, tuple[bool, int]]) -> None:
+        self._rows[namespace] = (now, rows)
 
 
 class SocketFiles:
@@ -96,8 +147,14 @@ class SocketFiles:
     be read (another user, hidepid): then the metrics are absent.
     """
 
-    def __init__(self, process_folder: str) -> None:
+    def __init__(self, process_folder: str, tables: TcpTables | None = None) -> None:
         self._fd_folder = f"{process_folder}/fd"
+        self._shared = tables if tables is not None else TcpTables()
+        try:
+            # the network namespace, named by its inode (a recorded tree has none: its folder then)
+            self._namespace: object = os.stat(f"{process_folder}/ns/net").st_ino
+        except OSError:
+            self._namespace = process_folder
         self._tables: list[int] = []
         self._denied = False
         for name in ("net/tcp", "net/tcp6"):  # tcp6 is missing where IPv6 is off
@@ -125,7 +182,8 @@ class SocketFiles:
         return frozenset(inodes)
 
     def _read_table(self, fd: int) -> bytes:
-        # the table spans the whole namespace and may exceed one read
+        # the table spans the whole namespace; a read returns about a page
+        # of it, so a short read is not its end: only an empty one is
         chunks = []
         offset = 0
         while chunk := os.pread(fd, _CHUNK, offset):
@@ -133,8 +191,17 @@ class SocketFiles:
             offset += len(chunk)
         return b"".join(chunks)
 
-    def sample(self, fds: int | None) -> SocketTotals | None:
-        """The totals now, given the process's number of descriptors (None if unknown)."""
+    def _rows(self, now: float) -> dict[int, tuple[bool, int]]:
+        rows = self._shared.fresh(self._namespace, now)
+        if rows is None:
+            rows = {}
+            for fd in self._tables:
+                rows.update(parse_tcp_rows(self._read_table(fd)))
+            self._shared.store(self._namespace, now, rows)
+        return rows
+
+    def sample(self, fds: int | None, now: float) -> SocketTotals | None:
+        """The totals at ``now`` (monotonic s), given the process's number of descriptors (None if unknown)."""
         if self._denied or fds is None:
             return None
         self._since_refresh += 1
@@ -145,17 +212,14 @@ class SocketFiles:
                 return None
             self._inodes_at_fds = fds
             self._since_refresh = 0
-        totals = SocketTotals(0, 0, 0)
         if not self._inodes:
-            return totals  # no socket at all: nothing can be waiting
+            return SocketTotals(0, 0, 0)  # no socket at all: nothing can be waiting
         try:
-            for fd in self._tables:
-                totals = _add(totals, parse_tcp_table(self._read_table(fd), self._inodes))
+            return totals_of(self._rows(now), self._inodes)
         except OSError as exc:
             if exc.errno in (errno.EACCES, errno.EPERM):
                 return None
             raise
-        return totals
 
     def close(self) -> None:
         for fd in self._tables:

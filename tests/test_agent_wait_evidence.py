@@ -17,7 +17,7 @@ import pytest
 from qbfd.agent.procfs import Procfs
 from qbfd.agent.sampler import ProcessWatch
 from qbfd.agent.selector import Selector, resolve
-from qbfd.agent.sockets import SocketTotals, parse_socket_link, parse_tcp_table
+from qbfd.agent.sockets import SocketFiles, SocketTotals, TcpTables, parse_socket_link, parse_tcp_table
 from qbfd.agent.threads import (
     SYSCALL_TABLES,
     ThreadFiles,
@@ -378,3 +378,17 @@ def test_new_threads_count_their_switches_from_their_start(spawn):
     alive, metrics = watch.sample(end)
     assert metrics["threads"] == 2.0
     assert metrics["ctx_voluntary_rate"] * (end - start) >= 100
+
+
+def test_one_reading_of_the_tcp_tables_serves_a_namespace_for_a_pass(tree: Path):
+    """Watches sharing TcpTables read a namespace's tables once per TABLE_MAX_AGE; later samples read them again."""
+    tables = TcpTables(max_age=0.1)
+    first, second = (SocketFiles(str(tree / str(FIXTURE_PID)), tables) for _ in range(2))
+    assert first.sample(fds=7, now=5.0) == SocketTotals(1000, 1, 1)
+    table = tree / f"{FIXTURE_PID}/net/tcp"
+    header = table.read_bytes().splitlines(keepends=True)[0]
+    with open(table, "r+b") as handle:  # in place: the files are kept open
+        handle.truncate(0)
+        handle.write(header)
+    assert second.sample(fds=7, now=5.05) == SocketTotals(1000, 1, 1)  # the same pass: the same reading
+    assert second.sample(fds=7, now=5.5) == SocketTotals(0, 0, 0)
