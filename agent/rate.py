@@ -48,6 +48,7 @@ DEFAULT_FLOORS: dict[str, float] = {
     "socket_pending_bytes": 4096.0,  # one page of unread data comes and goes
     "socket_connections": 0.5,  # any change of the count is significant
     "listen_backlog": 0.5,
+    "listen_sockets": 0.5,
 }
 #: Floor of a metric not listed in the floors.
 DEFAULT_FLOOR = 1.0

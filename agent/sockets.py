@@ -10,6 +10,8 @@ process's own sockets (``readlink`` of ``/proc/<pid>/fd/*`` reads
 ``socket_pending_bytes``  sum of rx_queue of its ESTABLISHED sockets
 ``socket_connections``    number of its ESTABLISHED sockets
 ``listen_backlog``        sum of rx_queue of its LISTEN sockets
+``listen_sockets``        number of its LISTEN sockets: a server (the diagnoser
+                          judges its silence by its demand)
 
 Listing the descriptors costs a readlink each, so the inode set is taken
 again only when the number of descriptors changes or every
@@ -56,6 +58,7 @@ class SocketTotals:
     pending_bytes: int
     connections: int
     listen_backlog: int
+    listening: int = 0
 
 
 def socket_metrics(totals: SocketTotals) -> dict[str, float]:
@@ -64,6 +67,7 @@ def socket_metrics(totals: SocketTotals) -> dict[str, float]:
         "socket_pending_bytes": float(totals.pending_bytes),
         "socket_connections": float(totals.connections),
         "listen_backlog": float(totals.listen_backlog),
+        "listen_sockets": float(totals.listening),
     }
 
 
@@ -100,18 +104,19 @@ def parse_tcp_rows(data: bytes) -> dict[int, tuple[bool, int]]:
 
 def totals_of(rows: dict[int, tuple[bool, int]], inodes: Collection[int]) -> SocketTotals:
     """Totals over the ``rows`` of the sockets ``inodes``."""
-    pending = connections = backlog = 0
+    pending = connections = backlog = listening = 0
     for inode in inodes:
         row = rows.get(inode)
         if row is None:
             continue
-        listening, rx_queue = row
-        if listening:
+        is_listening, rx_queue = row
+        if is_listening:
             backlog += rx_queue
+            listening += 1
         else:
             pending += rx_queue
             connections += 1
-    return SocketTotals(pending, connections, backlog)
+    return SocketTotals(pending, connections, backlog, listening)
 
 
 def parse_tcp_table(data: bytes, inodes: Collection[int]) -> SocketTotals:

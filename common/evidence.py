@@ -74,6 +74,7 @@ AGENT_METRICS = frozenset(
         "threads_timer_sleep",
         "threads_disk_wait",
         "threads_stopped",
+        "threads_unclassified",
         "input_rate",
         "socket_pending_bytes",
         "socket_connections",

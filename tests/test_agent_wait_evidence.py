@@ -125,7 +125,7 @@ def test_shares_leave_out_what_the_kernel_hid():
 def test_tcp_table_counts_only_the_processes_own_sockets():
     """Of a recorded namespace-wide table only the rows of the process's inodes count: 1000 unread bytes, one connection, one to accept."""
     table = (FIXTURE / "7402/net/tcp").read_bytes()
-    assert parse_tcp_table(table, {16696, 16697, 16698, 16699}) == SocketTotals(1000, 1, 1)
+    assert parse_tcp_table(table, {16696, 16697, 16698, 16699}) == SocketTotals(1000, 1, 1, 1)
     assert parse_tcp_table(table, {15756}) == SocketTotals(0, 1, 0)  # the client's end, another process
     assert parse_tcp_table(table, set()) == SocketTotals(0, 0, 0)
     assert parse_socket_link("socket:[16697]") == 16697
@@ -384,11 +384,11 @@ def test_one_reading_of_the_tcp_tables_serves_a_namespace_for_a_pass(tree: Path)
     """Watches sharing TcpTables read a namespace's tables once per TABLE_MAX_AGE; later samples read them again."""
     tables = TcpTables(max_age=0.1)
     first, second = (SocketFiles(str(tree / str(FIXTURE_PID)), tables) for _ in range(2))
-    assert first.sample(fds=7, now=5.0) == SocketTotals(1000, 1, 1)
+    assert first.sample(fds=7, now=5.0) == SocketTotals(1000, 1, 1, 1)
     table = tree / f"{FIXTURE_PID}/net/tcp"
     header = table.read_bytes().splitlines(keepends=True)[0]
     with open(table, "r+b") as handle:  # in place: the files are kept open
         handle.truncate(0)
         handle.write(header)
-    assert second.sample(fds=7, now=5.05) == SocketTotals(1000, 1, 1)  # the same pass: the same reading
+    assert second.sample(fds=7, now=5.05) == SocketTotals(1000, 1, 1, 1)  # the same pass: the same reading
     assert second.sample(fds=7, now=5.5) == SocketTotals(0, 0, 0)
