@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from qbfd.common import transport
 from qbfd.common.argtypes import seconds
@@ -48,6 +49,17 @@ def run(args: argparse.Namespace) -> int:
     return int(getattr(importlib.import_module(module), name)(args))
 
 
+def _minutes(text: str) -> float:
+    """A finite number of minutes > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of minutes") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number of minutes > 0, got {text}")
+    return value
+
+
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``qbfd eval``."""
     parser.add_argument("--out", default="out/eval", help="folder for results.json and the figures (default out/eval)")
@@ -55,11 +67,40 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plugin", action="append", help="evaluate only these methods (repeatable)")
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: 2)")
     parser.add_argument("--fixture", default=None, help="measured process levels (default: sim/fixtures/process_states.json)")
+    workloads = parser.add_argument_group("workload suite of real programs (--workloads)")
+    workloads.add_argument("--workloads", action="store_true",
+                           help="run real third-party programs through healthy phases and real failures, then evaluate")
+    workloads.add_argument("--programs", default=None, metavar="A,B",
+                           help="programs of the suite (default all: redis,postgresql,mosquitto,uvicorn)")
+    workloads.add_argument("--healthy-minutes", type=_minutes, default=None, metavar="M",
+                           help="minutes of healthy phases per program (default 30; --quick 2.5)")
+    workloads.add_argument("--phase-seconds", type=seconds, default=None, metavar="S",
+                           help="mean length of a healthy phase (default 75; --quick 20)")
+    workloads.add_argument("--failure-seconds", type=seconds, default=None, metavar="S",
+                           help="length of a failure phase (default 30; --quick 20)")
+    workloads.add_argument("--seed", type=int, default=2014, help="seed of the schedules and the load (default 2014)")
+    workloads.add_argument("--traces-from", default=None, metavar="DIR",
+                           help="evaluate the traces already recorded in DIR instead of recording")
 
 
 def run_eval(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    if args.workloads:
+        from qbfd.sim.workloads.suite import main_workloads, parse_programs
+
+        return main_workloads(
+            Path(args.out), programs=parse_programs(args.programs), quick=args.quick,
+            healthy_minutes=args.healthy_minutes, phase_seconds=args.phase_seconds,
+            failure_seconds=args.failure_seconds, methods=args.plugin, seed=args.seed,
+            traces_from=Path(args.traces_from) if args.traces_from else None,
+        )
+    workload_only = [f for f, v in (("--programs", args.programs), ("--healthy-minutes", args.healthy_minutes),
+                                    ("--traces-from", args.traces_from)) if v is not None]
+    if workload_only:
+        from qbfd.common.errors import ConfigError
+
+        raise ConfigError(f"only with --workloads: {', '.join(workload_only)}")
     from qbfd.sim.evaluation import main_eval
 
     return main_eval(
