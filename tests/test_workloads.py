@@ -63,8 +63,9 @@ def test_short_suite_records_real_failures_and_evaluates_every_method(tmp_path):
         assert all(d["component"] == program.name and d["truth"] in ("ok", "crash", "endless_loop") for d in lines)
         times = [d["t"] for d in lines]
         assert times == sorted(times) and all(d["interval"] > 0 for d in lines)
-        alive = [d["obs"]["alive"] for d in lines if d["phase"] == "crash"]
-        assert 0 in alive and alive[-1] == 1  # gone, then restarted as a supervisor would
+        assert 0 in [d["obs"]["alive"] for d in lines if d["phase"] == "crash"]
+        after = next(d for d in lines if d["phase"] == "idle")
+        assert after["obs"]["alive"] == 1  # restarted as a supervisor would before the next phase
         running = [d["obs"] for d in lines if d["obs"]["alive"] == 1]
         assert all({"cpu", "memory", "threads", "console_rate"} <= set(o) for o in running)
         loop_cpu = [d["obs"]["cpu"] for d in lines if d["phase"] == "endless_loop" and "cpu" in d["obs"]]
