@@ -19,6 +19,7 @@ from typing import Any, Sequence
 
 from qbfd.common.errors import ConfigError
 from qbfd.sim.workloads import PROGRAMS, program_class
+from qbfd.sim.workloads.base import FAILURES, HEALTHY_PHASES
 from qbfd.sim.workloads.evaluate import METHODS, evaluate_traces
 from qbfd.sim.workloads.record import record, schedule
 
@@ -94,7 +95,7 @@ def main_workloads(
         "results": results,
     }
     (out / "results.json").write_text(json.dumps(document, indent=1) + "\n")
-    table = markdown_table(results)
+    table = markdown_table(results) + "\n" + phase_table(results)
     (out / "results.md").write_text(table)
     print(table)
     figure = draw_figure(results, out / "workloads.png")
@@ -126,6 +127,34 @@ def markdown_table(results: dict[str, Any]) -> str:
                 f"| {_num(r['median_time_to_diagnosis'], '{:.1f} s')} | {_pct(r['correctness'])} |"
             )
     return "\n".join(rows) + "\n"
+
+
+def phase_table(results: dict[str, Any]) -> str:
+    """Per program and phase: the share of slices not OK (healthy) or not diagnosed right (failures)."""
+    methods = list(next(iter(results.values()))) if results else []
+    rows = [
+        "| program | phase | " + " | ".join(methods) + " |",
+        "|---|---|" + "---|" * len(methods),
+    ]
+    for program, by_method in results.items():
+        phases = sorted({ph for r in by_method.values() for ph in r["per_phase"]}, key=_phase_order)
+        for phase in phases:
+            cells = []
+            for method in methods:
+                row = by_method[method]["per_phase"].get(phase)
+                if row is None:
+                    cells.append("—")
+                elif phase in FAILURES:
+                    cells.append(f"{100 * (1 - row['correctness']):.0f} % wrong")
+                else:
+                    cells.append(f"{100 * row['not_ok_share']:.0f} % not OK")
+            rows.append(f"| {program} | {phase} | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def _phase_order(phase: str) -> int:
+    order = ["warmup", *HEALTHY_PHASES, *FAILURES]
+    return order.index(phase) if phase in order else len(order)
 
 
 def draw_figure(results: dict[str, Any], path: Path) -> Path | None:
