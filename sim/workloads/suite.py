@@ -90,7 +90,10 @@ def main_workloads(
         "created": time.strftime("%Y-%m-%d %H:%M:%S"),
         "seconds": time.time() - started,
         "methods": methods,
-        "programs": {n: {"kind": program_class(n).kind, "failures": list(program_class(n).failures)} for n in programs},
+        "programs": {
+            n: {"kind": program_class(n).kind, "failures": list(program_class(n).failures), "how": program_class(n).how}
+            for n in programs
+        },
         "recording": {n: {k: v for k, v in info.items() if k != "phases"} for n, info in summary.get("programs", {}).items()},
         "results": results,
     }
