@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import math
 
 from qbfd.common import transport
-from qbfd.common.argtypes import seconds
+from qbfd.common.argtypes import positive, seconds
 
 COMMANDS = ("deadlock", "endless_loop", "crash", "recover")
 
@@ -49,15 +48,7 @@ def run(args: argparse.Namespace) -> int:
     return int(getattr(importlib.import_module(module), name)(args))
 
 
-def _minutes(text: str) -> float:
-    """A finite number of minutes > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of minutes") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number of minutes > 0, got {text}")
-    return value
+_minutes = positive("minutes")
 
 
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:

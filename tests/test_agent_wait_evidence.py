@@ -67,8 +67,8 @@ def _kernel_numbers(header: Path) -> dict[str, int]:
 def test_syscall_tables_agree_with_the_kernel_headers(machine: str, header: str):
     """Every system call number in a table is the one in the kernel's uapi header of that architecture."""
     path = Path(header)
-    if not path.exists():
-        pytest.skip(f"{header} is not installed (linux-libc-dev)")
+    # the headers come with gcc (linux-libc-dev) on every machine of this kind: missing is a failure, not a skip
+    assert path.exists(), f"{header} is not installed (Debian linux-libc-dev)"
     numbers = _kernel_numbers(path)
     assert {name: numbers.get(name) for name in SYSCALL_TABLES[machine]} == SYSCALL_TABLES[machine]
 
