@@ -49,6 +49,8 @@ DEFAULT_FLOORS: dict[str, float] = {
     "socket_connections": 0.5,  # any change of the count is significant
     "listen_backlog": 0.5,
     "listen_sockets": 0.5,
+    "connections_served": 0.5,
+    "requests_unanswered": 0.5,  # a request waiting, or answered: at once
 }
 #: Floor of a metric not listed in the floors.
 DEFAULT_FLOOR = 1.0

@@ -16,7 +16,8 @@ process, with a new pid, is found at the next sample), keeps the process's
                      context switches per second over all threads (:mod:`.threads`)
 ``threads_<category>`` fraction of the threads running, waiting for an event,
                      for a lock, for a timer, for the disk, or stopped
-``socket_pending_bytes``, ``socket_connections``, ``listen_backlog``, ``listen_sockets``
+``socket_pending_bytes``, ``socket_connections``, ``listen_backlog``, ``listen_sockets``,
+``connections_served``, ``requests_unanswered``
                      what waits for the process on its TCP sockets (:mod:`.sockets`)
 
 A rate needs the counters at the start of the interval. When the process
@@ -63,6 +64,8 @@ PROCESS_METRICS = (
     "socket_connections",
     "listen_backlog",
     "listen_sockets",
+    "connections_served",
+    "requests_unanswered",
 )
 # A process with no thread examined yet: every thread found later is new.
 _NO_THREADS = ThreadSample(0, {}, 0, 0, {})

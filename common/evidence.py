@@ -80,6 +80,8 @@ AGENT_METRICS = frozenset(
         "socket_connections",
         "listen_backlog",
         "listen_sockets",
+        "connections_served",
+        "requests_unanswered",
     }
 )
 

@@ -17,6 +17,7 @@ import pytest
 from qbfd.agent.procfs import Procfs
 from qbfd.agent.sampler import ProcessWatch
 from qbfd.agent.selector import Selector, resolve
+from qbfd.agent.tcpdiag import TCP_CLOSE_WAIT, TCP_ESTABLISHED, DiagRow
 from qbfd.agent.sockets import SocketFiles, SocketTotals, TcpTables, parse_socket_link, parse_tcp_table
 from qbfd.agent.threads import (
     SYSCALL_TABLES,
@@ -125,7 +126,7 @@ def test_shares_leave_out_what_the_kernel_hid():
 def test_tcp_table_counts_only_the_processes_own_sockets():
     """Of a recorded namespace-wide table only the rows of the process's inodes count: 1000 unread bytes, one connection, one to accept."""
     table = (FIXTURE / "7402/net/tcp").read_bytes()
-    assert parse_tcp_table(table, {16696, 16697, 16698, 16699}) == SocketTotals(1000, 1, 1, 1)
+    assert parse_tcp_table(table, {16696, 16697, 16698, 16699}) == SocketTotals(1000, 1, 1, 1, served=1)
     assert parse_tcp_table(table, {15756}) == SocketTotals(0, 1, 0)  # the client's end, another process
     assert parse_tcp_table(table, set()) == SocketTotals(0, 0, 0)
     assert parse_socket_link("socket:[16697]") == 16697
@@ -349,6 +350,108 @@ def test_server_that_stopped_reading_shows_pending_bytes_and_backlog(spawn):
             client.close()
 
 
+def test_requests_waiting_for_a_reply_are_counted_on_served_connections(spawn):
+    """A server that answers one connection, only reads the next and leaves a third the peer closed: one answered, two waiting.
+
+    Its own outgoing connection (to the test's listener) is not served: the
+    data coming in on it is no request to this process.
+    """
+    outside = socket.socket()
+    outside.bind(("127.0.0.1", 0))
+    outside.listen()
+    server = spawn(
+        f"""
+        import socket, sys, time
+        listener = socket.socket()
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(16)
+        out = socket.create_connection(("127.0.0.1", {outside.getsockname()[1]}))
+        print(listener.getsockname()[1], flush=True)
+        answered, _ = listener.accept()
+        answered.recv(100)
+        answered.sendall(b"reply")
+        unanswered, _ = listener.accept()
+        unanswered.recv(100)  # read, never answered: stuck
+        closed, _ = listener.accept()  # its peer closes; it never notices
+        print("ready", flush=True)
+        time.sleep(600)
+        """,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    port = int(server.stdout.readline())
+    peer, _ = outside.accept()
+    clients = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(3)]
+    try:
+        clients[0].sendall(b"request")
+        assert clients[0].recv(100) == b"reply"
+        clients[1].sendall(b"request")
+        assert server.stdout.readline() == "ready\n"
+        clients[2].close()
+        peer.sendall(b"data in on the server's own outgoing connection")
+        watch = real_watch(server.pid)
+        metrics = wait_for(
+            lambda: (m := watch.sample(time.monotonic())[1]).get("requests_unanswered") == 2.0 and m,
+            what="two requests waiting",
+        )
+        assert metrics["connections_served"] == 3.0  # the closed one lingers in CLOSE_WAIT, still its
+        assert metrics["socket_connections"] == 3.0  # ESTABLISHED only: the two served and its own outgoing one
+        assert metrics["listen_sockets"] == 1.0
+    finally:
+        for client in clients:
+            client.close()
+        peer.close()
+        outside.close()
+
+
+def test_answer_due_from_traffic_times_and_segment_counts():
+    """A request is waiting when data came in after data went out, when nothing ever went out, or when only data came in since the last listing."""
+    def row(recv_ms, sent_ms, segs_in, segs_out, state=TCP_ESTABLISHED):
+        return DiagRow(1, state, 80, 0, recv_ms, sent_ms, segs_in, segs_out)
+
+    assert row(10, 50, 3, 2).answer_due()  # came in 10 ms ago, the last reply went out 50 ms ago
+    assert not row(50, 10, 3, 3).answer_due()  # answered since
+    assert row(8, 8, 1, 0).answer_due()  # the first request, in the tick the connection started: never answered
+    assert not row(8, 8, 1, 1).answer_due()  # request and reply within one tick
+    assert row(8, 8, 5, 4).answer_due(before=row(900, 900, 4, 4))  # a request since the last listing, no reply
+    assert not row(8, 8, 5, 5).answer_due(before=row(900, 900, 4, 4))
+    assert not row(8, 8, None, None).answer_due(before=row(900, 900, None, None))  # a kernel before 4.6: times only
+    assert row(500, 500, 0, 0, state=TCP_CLOSE_WAIT).answer_due()  # the peer gave up waiting
+
+
+def test_without_sock_diag_the_tables_give_everything_but_unanswered_requests(spawn):
+    """Where netlink is not used (another namespace), the /proc tables give the served connections, not the waiting requests."""
+    server = spawn(
+        """
+        import socket, sys, time
+        listener = socket.socket()
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(16)
+        print(listener.getsockname()[1], flush=True)
+        connection, _ = listener.accept()
+        connection.recv(100)
+        time.sleep(600)
+        """,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    port = int(server.stdout.readline())
+    client = socket.create_connection(("127.0.0.1", port), timeout=5)
+    try:
+        client.sendall(b"request")
+        procfs = Procfs()
+        watch = ProcessWatch("server", lambda: resolve(Selector.parse(f"pid:{server.pid}"), procfs), procfs,
+                             tcp_tables=TcpTables(use_diag=False))
+        metrics = wait_for(
+            lambda: (m := watch.sample(time.monotonic())[1]).get("connections_served") == 1.0 and m,
+            what="the connection to be accepted",
+        )
+        assert "requests_unanswered" not in metrics
+        assert metrics["socket_connections"] == 1.0 and metrics["listen_sockets"] == 1.0
+    finally:
+        client.close()
+
+
 def test_new_threads_count_their_switches_from_their_start(spawn):
     """A thread started between two samples adds the switches it made since its start, though the previous sample never saw it."""
     child = spawn(
@@ -384,11 +487,11 @@ def test_one_reading_of_the_tcp_tables_serves_a_namespace_for_a_pass(tree: Path)
     """Watches sharing TcpTables read a namespace's tables once per TABLE_MAX_AGE; later samples read them again."""
     tables = TcpTables(max_age=0.1)
     first, second = (SocketFiles(str(tree / str(FIXTURE_PID)), tables) for _ in range(2))
-    assert first.sample(fds=7, now=5.0) == SocketTotals(1000, 1, 1, 1)
+    assert first.sample(fds=7, now=5.0) == SocketTotals(1000, 1, 1, 1, served=1)
     table = tree / f"{FIXTURE_PID}/net/tcp"
     header = table.read_bytes().splitlines(keepends=True)[0]
     with open(table, "r+b") as handle:  # in place: the files are kept open
         handle.truncate(0)
         handle.write(header)
-    assert second.sample(fds=7, now=5.05) == SocketTotals(1000, 1, 1, 1)  # the same pass: the same reading
+    assert second.sample(fds=7, now=5.05) == SocketTotals(1000, 1, 1, 1, served=1)  # the same pass: the same reading
     assert second.sample(fds=7, now=5.5) == SocketTotals(0, 0, 0)
