@@ -39,6 +39,9 @@ def test_schedule_has_the_healthy_time_every_phase_and_every_failure():
     assert {p.phase for p in phases} >= set(HEALTHY_PHASES) | set(FAILURES)
     assert phases == schedule(FAILURES, healthy_seconds=1800.0, seed=7)
     assert phases != schedule(FAILURES, healthy_seconds=1800.0, seed=8)
+    # a leak is given three failure lengths to show as steady growth
+    assert {p.seconds for p in phases if p.truth == "resource_leak"} == {90.0}
+    assert {p.seconds for p in phases if p.truth not in ("ok", "resource_leak")} == {30.0}
 
 
 def test_bad_program_names_are_refused_naming_the_flag():

@@ -57,6 +57,12 @@ class PhaseSpec:
         return self.phase if self.phase in FAILURES else HEALTHY
 
 
+#: A leak shows as steady growth over a minute or more, not in seconds: told
+#: from a one-off step (a job that loads data once) only by lasting, it is
+#: given this many failure lengths to be found in.
+LEAK_FACTOR = 3
+
+
 def schedule(
     failures: Sequence[str],
     *,
@@ -69,7 +75,8 @@ def schedule(
     """Warm-up, then rounds of every healthy phase in a seeded order, a failure after every two.
 
     Ends once the healthy phases add up to ``healthy_seconds`` (the warm-up
-    not counted) and every failure has happened at least once.
+    not counted) and every failure has happened at least once. A resource
+    leak lasts :data:`LEAK_FACTOR` times ``failure_seconds``.
     """
     rng = random.Random(seed)
     phases = [PhaseSpec(WARMUP_PHASE, warmup_seconds)]
@@ -87,7 +94,8 @@ def schedule(
         phases.append(PhaseSpec(round_phases.pop(), seconds))
         healthy += seconds
         if failures and len(phases) % 3 == 0:
-            phases.append(PhaseSpec(failures[n_failures % len(failures)], failure_seconds))
+            failure = failures[n_failures % len(failures)]
+            phases.append(PhaseSpec(failure, failure_seconds * (LEAK_FACTOR if failure == "resource_leak" else 1)))
             n_failures += 1
     return phases
 
