@@ -8,7 +8,10 @@ project's measured figures). The agent samples a process from four reads:
            faults, state and start time
 ``statm``  resident pages, exact: the rss in ``stat`` is the kernel's
            per-cpu approximation (Linux >= 6.2), off by up to 64 pages per
-           cpu; ``statm`` sums it, as ``status`` and psutil do
+           cpu; ``statm`` sums it, as ``status`` and psutil do. Its shared
+           pages (file-backed and shared memory) subtracted, the private
+           ones (``RssAnon``): a leak grows these, while touching a shared
+           cache (a database's buffers) grows the shared ones only
 ``io``     bytes through read()/write() of every thread (needs the same user)
 ``fd``     the number of open descriptors, as the ``st_size`` of the
            directory (Linux >= 6.2), else by listing it (needs the same user)
@@ -35,6 +38,7 @@ __all__ = [
     "parse_io",
     "parse_stat",
     "parse_statm",
+    "parse_statm_pages",
 ]
 
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
@@ -112,10 +116,16 @@ def parse_stat(data: bytes) -> ProcStat:
 
 def parse_statm(data: bytes) -> int:
     """The resident pages in the content of ``/proc/<pid>/statm`` (its second field)."""
+    return parse_statm_pages(data)[0]
+
+
+def parse_statm_pages(data: bytes) -> tuple[int, int]:
+    """The resident and the private resident pages (resident minus shared: fields 2 and 3) of a ``statm``."""
     fields = data.split()
-    if len(fields) < 2:
+    if len(fields) < 3:
         raise ValueError(f"not a /proc/<pid>/statm line: {data[:80]!r}")
-    return int(fields[1])
+    resident = int(fields[1])
+    return resident, max(0, resident - int(fields[2]))
 
 
 def parse_io(data: bytes) -> IoCounters:
@@ -269,6 +279,10 @@ class ProcessFiles:
     def resident_pages(self) -> int:
         """The exact resident set size, in pages."""
         return parse_statm(self._pread(self._statm_fd))
+
+    def memory_pages(self) -> tuple[int, int]:
+        """The exact resident set size and its private part, in pages."""
+        return parse_statm_pages(self._pread(self._statm_fd))
 
     def io(self) -> IoCounters | None:
         """The process's I/O counters, None if access is denied (another user)."""

@@ -24,6 +24,7 @@ DEFAULT_FLOORS: dict[str, float] = {
     # one 10 ms clock tick over a 1 s interval is 1 %, so a few % is noise
     "cpu": 5.0,
     "memory": 1024.0 * 1024.0,  # bytes: allocators grow in pages and arenas
+    "memory_private": 1024.0 * 1024.0,
     "threads": 0.5,  # any change of the thread count is significant
     "fds": 0.5,  # idem for open file descriptors
     # rates are counted over the interval: +-1 event per second is quantisation

@@ -7,6 +7,7 @@ process, with a new pid, is found at the next sample), keeps the process's
 
 ``cpu``              % of one core over the interval (all threads, user + system)
 ``memory``           resident set size, bytes
+``memory_private``   its private part (anonymous pages: heap, stacks), bytes
 ``threads``          number of threads
 ``fds``              open file descriptors (same user only)
 ``page_fault_rate``  minor + major page faults per second
@@ -51,6 +52,7 @@ log = logging.getLogger("qbfd.agent")
 PROCESS_METRICS = (
     "cpu",
     "memory",
+    "memory_private",
     "threads",
     "fds",
     "page_fault_rate",
@@ -90,6 +92,8 @@ class Reading:
     threads: ThreadSample | None = None
     #: the TCP sockets, None if not read or unreadable
     sockets: SocketTotals | None = None
+    #: private resident pages (statm), None if not read
+    private_pages: int | None = None
 
 
 def rates(
@@ -111,6 +115,8 @@ def rates(
         "memory": float(pages * PAGE_SIZE),
         "threads": float(stat.threads),
     }
+    if current.private_pages is not None:
+        metrics["memory_private"] = float(current.private_pages * PAGE_SIZE)
     if current.fds is not None:
         metrics["fds"] = float(current.fds)
     if current.threads is not None:
@@ -273,14 +279,14 @@ class ProcessWatch:
     def _read(self, now: float) -> Reading:
         assert self._files is not None
         stat = self._files.stat()
-        pages = self._files.resident_pages()
+        pages, private = self._files.memory_pages()
         fds = self._files.fds()
         io = self._files.io()
         threads = self._threads.sample(stat.threads) if self._threads is not None else None
         sockets = self._sockets.sample(fds, now) if self._sockets is not None else None
         if io is None:
-            return Reading(now, stat, pages, fds, None, None, threads, sockets)
-        return Reading(now, stat, pages, fds, io.read_chars, io.write_chars, threads, sockets)
+            return Reading(now, stat, pages, fds, None, None, threads, sockets, private)
+        return Reading(now, stat, pages, fds, io.read_chars, io.write_chars, threads, sockets, private)
 
     def _interval_start_ticks(self, previous: Reading | None, current: Reading) -> float | None:
         """The start of the interval in ticks after boot, read only if a thread is new (rarely)."""

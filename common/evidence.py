@@ -59,6 +59,7 @@ AGENT_METRICS = frozenset(
         "alive",
         "cpu",
         "memory",
+        "memory_private",
         "threads",
         "fds",
         "page_fault_rate",

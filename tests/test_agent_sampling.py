@@ -17,7 +17,7 @@ import psutil
 import pytest
 
 from qbfd.agent.config import load_config
-from qbfd.agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, parse_io, parse_stat, parse_statm
+from qbfd.agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, parse_io, parse_stat, parse_statm, parse_statm_pages
 from qbfd.agent.sampler import ProcessWatch, Unreadable
 from qbfd.agent.selector import Selector, own_lineage, resolve
 from qbfd.agent.service import Agent
@@ -60,6 +60,7 @@ def test_parse_stat_with_parentheses_and_spaces_in_the_name():
 def test_parse_recorded_io_statm_and_garbage():
     """io counters come from rchar/wchar, resident pages from statm; malformed files raise ValueError."""
     assert parse_statm(b"58846 2774 1524 1 0 7851 0\n") == 2774
+    assert parse_statm_pages(b"58846 2774 1524 1 0 7851 0\n") == (2774, 1250)  # resident, resident - shared
     io = parse_io(RECORDED_IO)
     assert (io.read_chars, io.write_chars) == (1686155, 2019)
     with pytest.raises(ValueError):
@@ -92,6 +93,7 @@ class FakeProc:
         threads: int = 1,
         start_ticks: int = 100,
         rss_pages: int = 1000,
+        shared_pages: int = 10,
         faults: int = 0,
         io: tuple[int, int] = (0, 0),
         fds: int = 3,
@@ -109,7 +111,7 @@ class FakeProc:
         (folder / "io").write_text(f"rchar: {io[0]}\nwchar: {io[1]}\nsyscr: 0\n")
         with open(folder / "statm", "r+b" if (folder / "statm").exists() else "wb") as handle:
             handle.truncate(0)
-            handle.write(f"{rss_pages * 20} {rss_pages} 100 1 0 {rss_pages} 0\n".encode())
+            handle.write(f"{rss_pages * 20} {rss_pages} {shared_pages} 1 0 {rss_pages} 0\n".encode())
         for entry in (folder / "fd").iterdir():
             entry.unlink()
         for fd in range(fds):
@@ -150,7 +152,9 @@ def test_watch_rates_on_a_fixture(fake: FakeProc):
     fake.write(20, cpu_ticks=100, faults=10, io=(1000, 0), threads=3, rss_pages=50, fds=4)
     procfs = Procfs(str(fake.root))
     watch = ProcessWatch("c", lambda: resolve(Selector.parse("pid:20"), procfs), procfs)
-    assert watch.sample(now=10.0) == (True, {"memory": 50.0 * PAGE_SIZE, "threads": 3.0, "fds": 4.0})
+    assert watch.sample(now=10.0) == (
+        True, {"memory": 50.0 * PAGE_SIZE, "memory_private": 40.0 * PAGE_SIZE, "threads": 3.0, "fds": 4.0}
+    )
     fake.write(20, cpu_ticks=100 + CLOCK_TICKS // 2, faults=30, io=(5000, 800), threads=3, rss_pages=60, fds=5)
     alive, metrics = watch.sample(now=12.0)
     assert alive
@@ -158,6 +162,7 @@ def test_watch_rates_on_a_fixture(fake: FakeProc):
         {
             "cpu": 25.0,  # half a second of cpu over two seconds
             "memory": 60.0 * PAGE_SIZE,
+            "memory_private": 50.0 * PAGE_SIZE,  # resident minus the 10 shared pages
             "threads": 3.0,
             "fds": 5.0,
             "page_fault_rate": 10.0,
@@ -221,7 +226,7 @@ def test_denied_io_leaves_the_byte_rates_out(fake: FakeProc, monkeypatch: pytest
     watch.sample(now=1.0)
     alive, metrics = watch.sample(now=2.0)
     assert alive
-    assert set(metrics) == {"cpu", "memory", "threads", "page_fault_rate"}
+    assert set(metrics) == {"cpu", "memory", "memory_private", "threads", "page_fault_rate"}
 
 
 def open_descriptors() -> int:

@@ -203,12 +203,12 @@ def test_beyond_the_cap_only_the_lowest_thread_ids_are_examined(tree: Path):
 
 
 def test_switched_off_wait_evidence_adds_nothing(tree: Path):
-    """A watch without wait evidence reports only the metrics it reported before."""
+    """A watch without wait evidence reports only the metrics that cost no extra read."""
     procfs = Procfs(str(tree))
     watch = ProcessWatch(
         "server", lambda: resolve(Selector.parse(f"pid:{FIXTURE_PID}"), procfs), procfs, wait_evidence=False
     )
-    assert set(watch.sample(now=1.0)[1]) == {"memory", "threads", "fds"}
+    assert set(watch.sample(now=1.0)[1]) == {"memory", "memory_private", "threads", "fds"}
 
 
 # ------------------------------------------------------------------ real processes
