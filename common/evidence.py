@@ -9,14 +9,20 @@ Why this exists: from CPU, messages and console lines alone, a server
 waiting for work and a server that cannot work look the same (no messages,
 no CPU). What tells them apart is *demand*: work that arrives or waits
 (messages on the component's inputs, bytes unread in its sockets,
-connections not yet accepted). A component is **demand-driven** when the
-agent measures a demand for it (``--input`` given, or a listening socket).
-For such a component:
+connections not yet accepted, requests read and not answered). A component
+is **demand-driven** when the agent measures a demand for it (``--input``
+given, a listening socket, or connections it serves). For such a component:
 
 - ``stall`` is derived: 1 when demand waits or arrives and the component
-  shows no progress at all over the interval (nothing read, written,
-  published or logged), 0 when demand is met with progress, absent without
-  demand (an idle component is neither stalled nor not);
+  shows no progress at all over the interval, 0 when demand is met with
+  progress, absent without demand (an idle component is neither stalled
+  nor not). Progress is what the component itself does: for one that
+  publishes on zenoh (``msg_rate`` measured) its messages or console lines,
+  since its session keeps switching and moving bytes whatever the
+  component does; for a server, any voluntary context switch (a thread
+  that waited for the next request, a disk read, a lock, and got it: a
+  spinning or blocked server makes none, while it may still write error
+  replies or its log may be another process's too);
 - while there is no demand, a reading at one of the model's *quiet* levels
   (``[demand.quiet]``: no messages, no console lines, few voluntary
   switches, little CPU) is left out of the evidence: silence without demand
@@ -28,8 +34,8 @@ is left as it is: its silence is evidence, as before.
 
 Other derived observations: ``blocked`` (share of threads that wait on a
 lock, a timer or the disk, or are stopped: no thread free to take work) and
-``growth`` (the steepest steady relative growth of memory, threads or
-descriptors, per minute, over the last minutes: a leak).
+``growth`` (the steepest steady relative growth of private memory, threads
+or descriptors, per minute, over the last minute and a half: a leak).
 """
 
 from __future__ import annotations
@@ -87,25 +93,27 @@ AGENT_METRICS = frozenset(
 )
 
 #: Work arriving or waiting.
-DEMAND_METRICS = ("input_rate", "socket_pending_bytes", "listen_backlog")
-#: Any of these above zero over an interval is progress: the outputs the user
-#: named (``--topic``, ``--log``, ``--exec`` pipes) where there are any, else
-#: bytes read or written. Not both: a zenoh component's session keeps reading
-#: and writing its socket (keep-alives, the very inputs it no longer handles)
-#: while the component itself is stuck.
+DEMAND_METRICS = ("input_rate", "socket_pending_bytes", "listen_backlog", "requests_unanswered")
+#: What counts as progress (:func:`_progress`): for a zenoh component the
+#: outputs the user named (``--topic``, ``--log``, ``--exec`` pipes), never its
+#: bytes read or written, since its session keeps reading and writing its
+#: socket (keep-alives, the very inputs it no longer handles) while the
+#: component itself is stuck; for a server its voluntary context switches;
+#: else the outputs, or the bytes where none are named.
 OUTPUT_METRICS = ("msg_rate", "console_rate")
 IO_METRICS = ("write_bytes_rate", "read_bytes_rate")
 PROGRESS_METRICS = OUTPUT_METRICS + IO_METRICS
 #: Thread states in which no thread is free to take new work.
 BLOCKED_STATES = ("threads_lock_wait", "threads_timer_sleep", "threads_disk_wait", "threads_stopped")
-#: Levels whose growth is a leak.
-GROWING_METRICS = ("memory", "threads", "fds")
+#: Levels whose growth is a leak; private memory where the agent sends it
+#: (a database backend's RSS grows for minutes as it touches shared buffers).
+GROWING_METRICS = ("memory_private", "threads", "fds")
 
 #: Derived observations: name -> what it means (for ``qbfd model check`` and docs).
 DERIVED = {
     "stall": "1 when demand waits or arrives without any progress, 0 when it is met; absent without demand",
     "blocked": "share of threads waiting on a lock, a timer or the disk, or stopped",
-    "growth": "steepest steady relative growth of memory, threads or fds, per minute, over the trend window",
+    "growth": "steepest steady relative growth of private memory (else RSS), threads or fds, per minute, over the trend window",
 }
 
 # below this a rate is zero: one event in a 5 s interval is 0.2/s, so this is
@@ -122,11 +130,16 @@ def demand_driven(evidence: Mapping[str, float]) -> bool:
     """Does the agent measure a demand for this component?
 
     It does for a component given ``--input`` (``input_rate`` is sent only
-    then) and for a process with a listening TCP socket (a server); a
+    then), for a process with a listening TCP socket (a server) and for one
+    serving connections another process accepted (a database backend); a
     component that only connects out (a zenoh client, a periodic producer)
     has no demand to measure.
     """
-    return "input_rate" in evidence or evidence.get("listen_sockets", 0.0) > 0
+    return (
+        "input_rate" in evidence
+        or evidence.get("listen_sockets", 0.0) > 0
+        or evidence.get("connections_served", 0.0) > 0
+    )
 
 
 def demand_present(evidence: Mapping[str, float]) -> bool:
@@ -139,8 +152,10 @@ class _Trend:
 
     Steadily: at least 3/4 of the steps between samples did not go down (a
     leak only ever grows; a working set that breathes goes up and down), and
-    the least-squares slopes of all three thirds of the window are positive;
-    the smallest counts. Needs half the window of history.
+    the least-squares slopes of all three thirds of the window (by time) are
+    positive; the smallest counts. A one-off job that grew the level once
+    lifts one third, or two: the others stay flat. Needs two thirds of the
+    window and two samples in every third.
     """
 
     __slots__ = ("window", "points")
@@ -156,17 +171,20 @@ class _Trend:
         points.append((t, value))
         while points and t - points[0][0] > self.window:
             points.popleft()
-        if len(points) < 9 or t - points[0][0] < self.window / 2:
+        start = points[0][0]
+        span = t - start
+        if len(points) < 6 or span < self.window * 2 / 3:
             return None
         listed = list(points)
         steps = [b[1] - a[1] for a, b in zip(listed, listed[1:])]
         if sum(1 for s in steps if s >= 0) < 0.75 * len(steps):
             return 0.0
-        third = len(listed) // 3
-        # every third must grow: a one-off job shorter than a third that grew
-        # the working set once lifts two thirds at most, a leak lifts all
-        parts = (listed[:third], listed[third : 2 * third], listed[2 * third :])
-        return max(0.0, min(_relative_slope(part) for part in parts))
+        thirds: tuple[list[tuple[float, float]], ...] = ([], [], [])
+        for point in listed:
+            thirds[min(2, int(3 * (point[0] - start) / span))].append(point)
+        if any(len(part) < 2 for part in thirds):
+            return None
+        return max(0.0, min(_relative_slope(part) for part in thirds))
 
 
 def _relative_slope(points: list[tuple[float, float]]) -> float:
@@ -179,6 +197,16 @@ def _relative_slope(points: list[tuple[float, float]]) -> float:
         return 0.0
     slope = sum((p[0] - mean_t) * (p[1] - mean_v) for p in points) / var_t
     return max(0.0, slope * 60.0 / mean_v)
+
+
+def _progress(evidence: Mapping[str, float]) -> list[float]:
+    """The measured rates any of which above zero is progress (see the module docstring)."""
+    if "msg_rate" in evidence:
+        return [evidence[m] for m in OUTPUT_METRICS if m in evidence]
+    if "ctx_voluntary_rate" in evidence:
+        return [evidence["ctx_voluntary_rate"]]
+    measured = [evidence[m] for m in OUTPUT_METRICS if m in evidence]
+    return measured or [evidence[m] for m in IO_METRICS if m in evidence]
 
 
 class EvidenceDeriver:
@@ -202,7 +230,7 @@ class EvidenceDeriver:
         wanted: Iterable[str],
         quiet: Mapping[str, frozenset[int]] | None = None,
         bins: Mapping[str, object] | None = None,
-        trend_window: float = 120.0,
+        trend_window: float = 90.0,
     ):
         wanted = set(wanted)
         self.derive_stall = "stall" in wanted
@@ -224,9 +252,7 @@ class EvidenceDeriver:
                 trend.points.clear()  # a restarted process starts a new history
             return out
         if self.derive_stall and demand_driven(evidence) and demand_present(evidence):
-            measured = [evidence[m] for m in OUTPUT_METRICS if m in evidence]
-            if not measured:
-                measured = [evidence[m] for m in IO_METRICS if m in evidence]
+            measured = _progress(evidence)
             if measured:
                 out["stall"] = 0.0 if any(v > _ZERO for v in measured) else 1.0
         if self.derive_blocked and "threads_lock_wait" in evidence:
@@ -235,6 +261,8 @@ class EvidenceDeriver:
             growth = None
             for name, trend in self.trends.items():
                 value = evidence.get(name)
+                if value is None and name == "memory_private":
+                    value = evidence.get("memory")  # an agent that does not send it
                 if value is not None and math.isfinite(value):
                     g = trend.add(t, value)
                     if g is not None:

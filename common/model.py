@@ -85,6 +85,14 @@ class ObservationSpec(_Strict):
     #: (measurement noise, lag of rates at transitions). Never 0, so that no
     #: single reading can be impossible under every state.
     noise: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.05
+    #: Share of a learned failure-free row moved to the levels above the
+    #: highest one the warm-up saw: a healthy component gets busier than its
+    #: warm-up (a burst, a large job), so one reading up there must be no
+    #: proof of a failure. It is taken from the learned levels (at most half
+    #: of their share), never from the lowest level: a component that idled
+    #: through its warm-up keeps its quiet level as likely as before, or
+    #: idling would drift into a deadlock.
+    learned_above: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
 
     @model_validator(mode="after")
     def _shapes(self) -> "ObservationSpec":
@@ -477,7 +485,14 @@ def _learned_row(name: str, o: ObservationSpec, edges: np.ndarray, baseline: Bas
     # an idle component whose warm-up was all 'zero' then gets (1 - ε) + ε/K
     # on 'zero', more than a deadlock's (1 - ε), so idling never drifts into
     # deadlock; extra (e.g. add-one) smoothing would tip that balance.
-    return (1.0 - o.noise) * counts / counts.sum() + o.noise / k
+    row = (1.0 - o.noise) * counts / counts.sum() + o.noise / k
+    highest = int(np.flatnonzero(counts)[-1])
+    if o.learned_above > 0 and 0 < highest < k - 1:
+        donors = slice(1, highest + 1)
+        moved = min(o.learned_above, row[donors].sum() / 2)
+        row[donors] *= 1.0 - moved / row[donors].sum()
+        row[highest + 1 :] += moved / (k - 1 - highest)
+    return row
 
 
 def compile_model(spec: ModelSpec, baseline: Baseline | None = None, source: str = "<model>") -> CompileResult:

@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping
 
 from qbfd.common.compiled import CompiledModel
 from qbfd.common.errors import TraceError
-from qbfd.common.evidence import EvidenceDeriver
+from qbfd.common.evidence import EvidenceDeriver, known_observation
 from qbfd.common.model import LoadedModel, WarmUp
 from qbfd.diagnoser.dbn import decide
 
@@ -52,8 +52,12 @@ def _number(value: Any) -> float | None:
 def parse_trace(lines: Iterable[str], known: Iterable[str], source: str = "<trace>") -> Iterator[TraceLine]:
     """Validate trace lines; the first bad one raises :class:`TraceError` naming its number.
 
-    ``null`` is an explicitly missing value; NaN and inf are errors (a sensor
-    reading cannot be either, and JSON has no such numbers).
+    An observation name must be one the model reads or one the built-in
+    agent sends (a recorded trace carries every metric the agent measured,
+    and derived observations are computed from some of them); anything else
+    is a typo or a foreign trace. ``null`` is an explicitly missing value;
+    NaN and inf are errors (a sensor reading cannot be either, and JSON has
+    no such numbers).
     """
     known = set(known)
     last_t = -math.inf
@@ -77,8 +81,12 @@ def parse_trace(lines: Iterable[str], known: Iterable[str], source: str = "<trac
             raise TraceError(source, lineno, f"'obs' must be an object, got {type(obs).__name__}")
         values: dict[str, float] = {}
         for name, raw in obs.items():
-            if name not in known:
-                raise TraceError(source, lineno, f"unknown observation {name!r} (the model has {sorted(known)})")
+            if name not in known and not known_observation(name):
+                raise TraceError(
+                    source, lineno,
+                    f"unknown observation {name!r}: neither read by the model ({', '.join(sorted(known))}) "
+                    f"nor sent by the agent",
+                )
             try:
                 value = _number(raw)
             except TypeError as exc:
@@ -185,7 +193,7 @@ def replay(
                 notify(f"observation {name!r} left out of the model: {why}")
             method = create(plugin, result.model, settings)
             deriver.use_model(result.model)
-        evidence = deriver.gate(evidence)
+        evidence = {k: v for k, v in deriver.gate(evidence).items() if k in method.model.observation_names}
         dt = slice_seconds if slice_seconds is not None else method.model.slice_seconds
         est = method.step(evidence or None, dt)
         yield {

@@ -31,6 +31,19 @@ SERVER_IDLE = {**SERVER_STEADY, "cpu": 0.1, "msg_rate": 0.0, "console_rate": 0.0
 # blocked in a long command while clients keep sending: requests pile up unread
 SERVER_BLOCKED = {**SERVER_IDLE, "ctx_voluntary_rate": 0.0, "socket_pending_bytes": 2400.0,
                   "threads_event_wait": 0.0, "threads_timer_sleep": 0.2}
+# a database backend forked per connection: no listener of its own, one served connection, its
+# log shared with every other backend (lines keep coming whatever it does); no topic
+BACKEND_STEADY = {
+    "cpu": 4.0, "memory": 20e6, "memory_private": 4e6, "threads": 1.0, "fds": 20.0, "console_rate": 8.0,
+    "read_bytes_rate": 100.0, "write_bytes_rate": 800.0, "ctx_voluntary_rate": 20.0, "ctx_involuntary_rate": 1.0,
+    "threads_running": 0.0, "threads_event_wait": 1.0, "threads_lock_wait": 0.0, "threads_timer_sleep": 0.0,
+    "threads_disk_wait": 0.0, "threads_stopped": 0.0, "socket_pending_bytes": 0.0, "socket_connections": 1.0,
+    "listen_backlog": 0.0, "listen_sockets": 0.0, "connections_served": 1.0, "requests_unanswered": 0.0,
+}
+# its client quiet: it waits in epoll for the next query
+BACKEND_IDLE = {**BACKEND_STEADY, "cpu": 0.0, "read_bytes_rate": 0.0, "write_bytes_rate": 0.0, "ctx_voluntary_rate": 0.0}
+# waiting for a table lock another session holds: also in epoll (on its latch), but a query is unanswered
+BACKEND_LOCKED = {**BACKEND_IDLE, "requests_unanswered": 1.0}
 PRODUCER = {"cpu": 12.0, "memory": 30e6, "threads": 4.0, "msg_rate": 10.0, "console_rate": 2.0,
             "ctx_voluntary_rate": 25.0, "threads_running": 0.0, "threads_event_wait": 0.5, "threads_lock_wait": 0.5,
             "socket_pending_bytes": 0.0, "socket_connections": 1.0}
@@ -82,6 +95,33 @@ def test_stall_needs_demand_and_is_absent_without_it():
     zenoh = {"input_rate": 5.0, "msg_rate": 0.0, "read_bytes_rate": 800.0, "write_bytes_rate": 300.0}
     assert d.derive(4, zenoh)["stall"] == 1.0
     assert demand_driven(SERVER_IDLE) and not demand_present(SERVER_IDLE) and not demand_driven(PRODUCER)
+    # a server without a topic: its own voluntary switches are its progress, not a log other processes write too
+    assert d.derive(5, BACKEND_LOCKED)["stall"] == 1.0
+    assert d.derive(6, {**BACKEND_LOCKED, "ctx_voluntary_rate": 30.0})["stall"] == 0.0
+    assert demand_driven(BACKEND_IDLE) and not demand_present(BACKEND_IDLE) and demand_present(BACKEND_LOCKED)
+
+
+def test_a_backend_waiting_for_its_client_is_ok_and_one_waiting_for_a_lock_is_a_deadlock(engine):
+    """Both wait in epoll with no cpu and no switches; only the unanswered query tells them apart."""
+    feed = Feed(engine, "backend")
+    feed.run(BACKEND_STEADY, 40)
+    idle = feed.run(BACKEND_IDLE, 120)
+    assert [e.level for e in idle if e.level != "OK"] == []
+    locked = feed.run(BACKEND_LOCKED, 10)
+    first = next(i for i, e in enumerate(locked) if e.level == "ERROR")
+    assert first <= 2 and all(e.diagnosis == "deadlock" for e in locked[first:])
+
+
+def test_a_busy_job_that_keeps_waiting_on_io_is_not_an_endless_loop(engine):
+    """A large job: a core busy for half a minute, but the server keeps switching (reads, writes): OK; a spin is not."""
+    feed = Feed(engine, "backend")
+    feed.run(BACKEND_STEADY, 40)
+    job = {**BACKEND_STEADY, "cpu": 90.0, "threads_running": 1.0, "ctx_voluntary_rate": 25.0,
+           "write_bytes_rate": 4e7, "requests_unanswered": 1.0}
+    busy = feed.run(job, 30)
+    assert [e.diagnosis for e in busy if e.level == "ERROR"] == []
+    spin = feed.run({**job, "ctx_voluntary_rate": 0.0, "write_bytes_rate": 0.0}, 8)
+    assert spin[-1].level == "ERROR" and spin[-1].diagnosis == "endless_loop"
 
 
 def test_a_request_driven_server_that_goes_idle_or_slow_stays_ok(engine):
@@ -124,21 +164,23 @@ def test_an_idle_server_that_spins_is_an_endless_loop(engine):
 
 
 def test_steady_memory_growth_is_a_leak_and_a_one_off_job_is_not(engine):
-    """Memory growing 6 % a minute for minutes is resource_leak; one bulk import that doubles it once is not."""
+    """Private memory growing 12 % a minute for minutes is resource_leak; one bulk import that doubles it once is not."""
     feed = Feed(engine)
     feed.run(SERVER_STEADY, 40)
-    memory = SERVER_STEADY["memory"]
+    memory = 30e6
     import_job = []
     for i in range(20):  # a bulk import: busy, memory doubles within 20 s, then stays
-        import_job += feed.run({**SERVER_STEADY, "cpu": 60.0, "memory": memory * (1 + (i + 1) / 20)}, 1)
-    import_job += feed.run({**SERVER_STEADY, "memory": 2 * memory}, 200)
+        grown = memory * (1 + (i + 1) / 20)
+        import_job += feed.run({**SERVER_STEADY, "cpu": 60.0, "memory_private": grown, "memory": grown + 10e6}, 1)
+    import_job += feed.run({**SERVER_STEADY, "memory_private": 2 * memory, "memory": 2 * memory + 10e6}, 200)
     assert [e.diagnosis for e in import_job if e.level != "OK"] == []
     leak = []
     base = 2 * memory
     for i in range(240):
-        leak += feed.run({**SERVER_STEADY, "memory": base * (1 + 0.06 * i / 60)}, 1)
+        grown = base * (1 + 0.12 * i / 60)
+        leak += feed.run({**SERVER_STEADY, "memory_private": grown, "memory": grown + 10e6}, 1)
     first = next(i for i, e in enumerate(leak) if e.level == "ERROR")
-    assert leak[first].diagnosis == "resource_leak" and first <= 150
+    assert leak[first].diagnosis == "resource_leak" and first <= 90
     assert all(e.diagnosis == "resource_leak" for e in leak[first + 5:])
 
 

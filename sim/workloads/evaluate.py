@@ -7,7 +7,12 @@ slice between observations. Once per method, with the configuration the
 live service builds without a file (``load_config(None, ...)``).
 
 Scored per slice (the latest estimate at every ``slice`` seconds), after the
-component's warm-up (its estimate has a posterior):
+component's warm-up (its estimate has a posterior), except in the
+:data:`SETTLE` seconds after a failure ends: the program is back, but the
+agent samples it at its own pace (an interval of up to 5 s) and the filter
+needs a reading or two to see it well again, so an alarm lasting into that
+window is the tail of a true one. How long that tail is, is reported
+(``recovery``: from a failure's end to the first OK estimate):
 
 * false ERROR episodes: maximal runs of ERROR slices while the truth is healthy;
   per hour of scored healthy time;
@@ -36,6 +41,8 @@ from qbfd.diagnoser.engine import DiagnosisEngine
 from qbfd.sim.workloads.base import HEALTHY
 
 METHODS = ("qbfd", "qbfd_soft", "fault_signature", "mmae")
+#: Seconds after a failure's end not scored (see the module docstring).
+SETTLE = 10.0
 
 
 @dataclass(frozen=True)
@@ -123,11 +130,14 @@ def score(
     healthy = not_ok = correct = scored = episodes = 0
     in_episode = False
     per_phase: dict[str, dict[str, float]] = {}
+    failure_ends = [p.end for p in phases if p.truth != HEALTHY]
     for t, est in slices:
         phase = _phase_at(phases, t)
         if phase is None or not est.posterior:
             in_episode = False
             continue  # outside the phases, or still warming up
+        if any(0.0 <= t - end < SETTLE for end in failure_ends):
+            continue  # settling after a failure: an alarm still on is the end of a true one
         scored += 1
         hit = est.diagnosis == phase.truth
         correct += hit
@@ -153,6 +163,7 @@ def score(
         search_end = failure_phases[n + 1].start if n + 1 < len(failure_phases) else math.inf
         first = next((t for t, est in every if p.start <= t < search_end and est.posterior
                       and est.diagnosis == p.truth), None)
+        back = next((t for t, est in every if p.end <= t < search_end and est.posterior and est.level == "OK"), None)
         failures.append({
             "failure": p.truth,
             "phase": p.phase,
@@ -160,6 +171,7 @@ def score(
             "seconds": p.end - p.start,
             "time_to_diagnosis": None if first is None else first - p.start,
             "within": first is not None and first < p.end,
+            "recovery": None if back is None else back - p.end,
         })
     hours = healthy * slice_seconds / 3600.0
     times = [f["time_to_diagnosis"] for f in failures if f["within"]]
@@ -177,6 +189,7 @@ def score(
         "failures": failures,
         "failures_diagnosed": sum(f["within"] for f in failures),
         "median_time_to_diagnosis": statistics.median(times) if times else None,
+        "median_recovery": statistics.median(r) if (r := [f["recovery"] for f in failures if f["recovery"] is not None]) else None,
         "per_phase": per_phase,
     }
 
