@@ -32,10 +32,16 @@ given, a listening socket, or connections it serves). For such a component:
 A component with no demand measured (a periodic producer: a driver, a timer)
 is left as it is: its silence is evidence, as before.
 
-Other derived observations: ``blocked`` (share of threads that wait on a
-lock, a timer or the disk, or are stopped: no thread free to take work) and
-``growth`` (the steepest steady relative growth of private memory, threads
-or descriptors, per minute, over the last minute and a half: a leak).
+Other derived observations: ``spin`` (1 when the process kept at least a
+quarter of a core busy through the interval without a single voluntary
+context switch: it computed without ever waiting for anything, which a
+server taking work never does for long, and an endless loop always does;
+absent when either is not measured), ``blocked`` (share of threads that
+wait on a lock, a timer or the disk, or are stopped: no thread free to
+take work) and
+``growth`` (the steepest steady growth of private memory (relative to the
+whole resident set), threads or descriptors, per minute, over the last
+minute and a half: a leak).
 """
 
 from __future__ import annotations
@@ -112,10 +118,13 @@ GROWING_METRICS = ("memory_private", "threads", "fds")
 #: Derived observations: name -> what it means (for ``qbfd model check`` and docs).
 DERIVED = {
     "stall": "1 when demand waits or arrives without any progress, 0 when it is met; absent without demand",
+    "spin": "1 when a quarter of a core or more was busy without a single voluntary context switch, else 0",
     "blocked": "share of threads waiting on a lock, a timer or the disk, or stopped",
     "growth": "steepest steady relative growth of private memory (else RSS), threads or fds, per minute, over the trend window",
 }
 
+#: cpu (% of one core) at or above which a process with no voluntary switch spins
+SPIN_CPU = 25.0
 # below this a rate is zero: one event in a 5 s interval is 0.2/s, so this is
 # only rounding, never a real event
 _ZERO = 1e-9
@@ -162,13 +171,14 @@ class _Trend:
 
     def __init__(self, window: float):
         self.window = window
-        self.points: deque[tuple[float, float]] = deque()
+        self.points: deque[tuple[float, float, float]] = deque()
 
-    def add(self, t: float, value: float) -> float | None:
+    def add(self, t: float, value: float, scale: float | None = None) -> float | None:
+        """The growth at ``t``; ``scale`` (default ``value``) is what the growth is relative to."""
         points = self.points
         if points and t <= points[-1][0]:
             points.clear()  # time went back (a restarted trace): start again
-        points.append((t, value))
+        points.append((t, value, value if scale is None else scale))
         while points and t - points[0][0] > self.window:
             points.popleft()
         start = points[0][0]
@@ -179,7 +189,7 @@ class _Trend:
         steps = [b[1] - a[1] for a, b in zip(listed, listed[1:])]
         if sum(1 for s in steps if s >= 0) < 0.75 * len(steps):
             return 0.0
-        thirds: tuple[list[tuple[float, float]], ...] = ([], [], [])
+        thirds: tuple[list[tuple[float, float, float]], ...] = ([], [], [])
         for point in listed:
             thirds[min(2, int(3 * (point[0] - start) / span))].append(point)
         if any(len(part) < 2 for part in thirds):
@@ -187,16 +197,17 @@ class _Trend:
         return max(0.0, min(_relative_slope(part) for part in thirds))
 
 
-def _relative_slope(points: list[tuple[float, float]]) -> float:
-    """Least-squares slope of ``points`` per minute, relative to their mean (0 if it is not positive)."""
+def _relative_slope(points: list[tuple[float, float, float]]) -> float:
+    """Least-squares slope of ``(t, value, scale)`` points per minute, relative to the mean scale (0 if not positive)."""
     n = len(points)
     mean_t = sum(p[0] for p in points) / n
     mean_v = sum(p[1] for p in points) / n
+    mean_scale = sum(p[2] for p in points) / n
     var_t = sum((p[0] - mean_t) ** 2 for p in points)
-    if var_t <= 0 or mean_v <= 0:
+    if var_t <= 0 or mean_scale <= 0:
         return 0.0
     slope = sum((p[0] - mean_t) * (p[1] - mean_v) for p in points) / var_t
-    return max(0.0, slope * 60.0 / mean_v)
+    return max(0.0, slope * 60.0 / mean_scale)
 
 
 def _progress(evidence: Mapping[str, float]) -> list[float]:
@@ -235,6 +246,7 @@ class EvidenceDeriver:
         wanted = set(wanted)
         self.derive_stall = "stall" in wanted
         self.derive_blocked = "blocked" in wanted
+        self.derive_spin = "spin" in wanted
         self.trends = {m: _Trend(trend_window) for m in GROWING_METRICS} if "growth" in wanted else {}
         self.quiet = dict(quiet or {})
         self.bins = dict(bins or {})
@@ -255,16 +267,24 @@ class EvidenceDeriver:
             measured = _progress(evidence)
             if measured:
                 out["stall"] = 0.0 if any(v > _ZERO for v in measured) else 1.0
+        if self.derive_spin and "cpu" in evidence and "ctx_voluntary_rate" in evidence:
+            spinning = evidence["cpu"] >= SPIN_CPU and evidence["ctx_voluntary_rate"] <= _ZERO
+            out["spin"] = 1.0 if spinning else 0.0
         if self.derive_blocked and "threads_lock_wait" in evidence:
             out["blocked"] = min(1.0, sum(evidence.get(m, 0.0) for m in BLOCKED_STATES))
         if self.trends:
             growth = None
             for name, trend in self.trends.items():
                 value = evidence.get(name)
-                if value is None and name == "memory_private":
-                    value = evidence.get("memory")  # an agent that does not send it
-                if value is not None and math.isfinite(value):
-                    g = trend.add(t, value)
+                scale = None
+                if name == "memory_private":
+                    # relative to the whole resident set: a small private part
+                    # would make the jitter of a cache filling up look steep
+                    scale = evidence.get("memory")
+                    if value is None:
+                        value = scale  # an agent that does not send it
+                if value is not None and math.isfinite(value) and (scale is None or math.isfinite(scale)):
+                    g = trend.add(t, value, scale)
                     if g is not None:
                         growth = g if growth is None else max(growth, g)
             if growth is not None:

@@ -88,10 +88,12 @@ class ObservationSpec(_Strict):
     #: Share of a learned failure-free row moved to the levels above the
     #: highest one the warm-up saw: a healthy component gets busier than its
     #: warm-up (a burst, a large job), so one reading up there must be no
-    #: proof of a failure. It is taken from the learned levels (at most half
-    #: of their share), never from the lowest level: a component that idled
-    #: through its warm-up keeps its quiet level as likely as before, or
-    #: idling would drift into a deadlock.
+    #: proof of a failure. It is taken from the levels the warm-up saw, in
+    #: proportion (at most half of their share). A component that idled
+    #: through its warm-up then reads its quiet level as a little less
+    #: likely than a deadlock does; the model must keep other evidence that
+    #: idling matches better (the generic model's thread states), or idling
+    #: would drift into a deadlock.
     learned_above: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
 
     @model_validator(mode="after")
@@ -487,8 +489,8 @@ def _learned_row(name: str, o: ObservationSpec, edges: np.ndarray, baseline: Bas
     # deadlock; extra (e.g. add-one) smoothing would tip that balance.
     row = (1.0 - o.noise) * counts / counts.sum() + o.noise / k
     highest = int(np.flatnonzero(counts)[-1])
-    if o.learned_above > 0 and 0 < highest < k - 1:
-        donors = slice(1, highest + 1)
+    if o.learned_above > 0 and highest < k - 1:
+        donors = slice(0, highest + 1)
         moved = min(o.learned_above, row[donors].sum() / 2)
         row[donors] *= 1.0 - moved / row[donors].sum()
         row[highest + 1 :] += moved / (k - 1 - highest)
