@@ -12,7 +12,7 @@ import argparse
 import logging
 import sys
 
-from qbfd.common import transport
+from qbfd.common import metrics, transport
 from qbfd.common.errors import QbfdError
 from qbfd.common.argtypes import seconds
 
@@ -62,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     output = parser.add_mutually_exclusive_group()
     output.add_argument("-v", "--verbose", action="store_true", help="log debug messages too")
     output.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
+    metrics.add_arguments(parser, example_port=9465)
     transport.add_arguments(parser)
 
 
@@ -113,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
     stop = StopSignal()
     stop.install()
     children = {}
+    server = None
     try:
         try:
             config = load_config(
@@ -136,6 +138,8 @@ def run(args: argparse.Namespace) -> int:
             # the writers of the agent's stdout/stderr are threads: started only
             # now, as the children's pre-exec hook needs a single-threaded fork
             start_agent_outputs()
+            # a thread too, so only now; bound before zenoh starts, so a port in use is said at once
+            server = metrics.MetricsServer.start(args.metrics) if args.metrics else None
             session = transport.open_session("client", connect=args.connect, config_file=args.zenoh_config)
         except QbfdError as exc:
             flush_agent_outputs(_FLUSH_TIMEOUT)  # what was logged before it comes first
@@ -143,6 +147,10 @@ def run(args: argparse.Namespace) -> int:
             return EXIT_USAGE
         with session:  # closing the session explicitly: an open one can hang the interpreter at exit
             agent = Agent(config, session, children, stop=stop)
+            if server is not None:
+                from qbfd.agent.metrics import AgentCollector
+
+                server.registry.register(AgentCollector.of(agent))
             try:
                 agent.start()
                 agent.run()
@@ -151,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
         log.info("stopped")
         return EXIT_OK
     finally:
+        if server is not None:
+            server.close()
         stop_children(children, config.grace_period if children else 0.0, stop)
         stop.close()
         flush_agent_outputs(_FLUSH_TIMEOUT)

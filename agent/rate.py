@@ -187,14 +187,15 @@ class SamplingRate:
         self._request = (max(interval, self.policy.min_interval), until)
 
     def requested(self, now: float) -> float | None:
-        """The interval the diagnoser requests at ``now``, None if no request holds."""
-        if self._request is None:
+        """The interval the diagnoser requests at ``now``, None if no request holds.
+
+        Only reads (an expired request stays until the next replaces it), so
+        the metrics endpoint may ask from its own thread.
+        """
+        request = self._request
+        if request is None or now >= request[1]:
             return None
-        interval, until = self._request
-        if now >= until:
-            self._request = None
-            return None
-        return interval
+        return request[0]
 
     def next_interval(self, now: float) -> float:
         """Seconds from the last sample to the next one, as of ``now``."""

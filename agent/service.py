@@ -120,6 +120,8 @@ class MonitoredComponent:
     errors: int = 0
     #: samples not taken because the process was there but could not be read
     skipped: int = 0
+    #: observations taken but not handed to zenoh (the put raised); their seq is skipped
+    publish_failures: int = 0
     last_sample: float = 0.0
     next_due: float = 0.0
     publisher: zenoh.Publisher | None = None
@@ -362,8 +364,17 @@ class Agent:
                 metrics=metrics,
             )
             assert component.publisher is not None
-            component.publisher.put(encode(observation))
-            component.seq += 1
+            payload = encode(observation)
+            component.seq += 1  # also when the put fails: the diagnoser sees the loss as a seq gap
+            try:
+                component.publisher.put(payload)
+            except zenoh.ZError as exc:
+                component.publish_failures += 1
+                if _worth_logging(component.publish_failures):
+                    log.warning(
+                        "component %s: observation not published (%d so far): %s",
+                        component.name, component.publish_failures, exc,
+                    )
         except Unreadable as exc:
             # nothing is published: alive=False would read as a crash of a
             # process that is still running. last_sample stays, so that the
@@ -417,10 +428,12 @@ class Agent:
             component.watch.close()
             if component.log_file is not None:
                 component.log_file.close()
-            if component.bad_hints.count or component.errors or component.skipped:
+            if component.bad_hints.count or component.errors or component.skipped or component.publish_failures:
                 log.info(
-                    "component %s: %d observations, %d sampling errors, %d samples skipped (unreadable), %d bad hints",
-                    component.name, component.seq, component.errors, component.skipped, component.bad_hints.count,
+                    "component %s: %d observations, %d sampling errors, %d samples skipped (unreadable), "
+                    "%d not published, %d bad hints",
+                    component.name, component.seq, component.errors, component.skipped,
+                    component.publish_failures, component.bad_hints.count,
                 )
         if self._token is not None:
             try:

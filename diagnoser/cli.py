@@ -7,7 +7,7 @@ import json
 import logging
 import sys
 
-from qbfd.common import transport
+from qbfd.common import metrics, transport
 from qbfd.common.argtypes import non_negative_seconds, seconds
 
 
@@ -21,6 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--stale-after", type=float, default=None, metavar="S", help="no evidence for S seconds: STALE (default: 3 x the agent's longest recent interval, at least 15)"
     )
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    metrics.add_arguments(parser, example_port=9464)
     transport.add_arguments(parser)
 
 
@@ -35,11 +36,17 @@ def run(args: argparse.Namespace) -> int:
         default_model=args.model,
         default_plugin=args.plugin,
     )
-    session = transport.session_from_args(args)
+    # bound before zenoh starts: a port in use is reported at once
+    server = metrics.MetricsServer.start(args.metrics) if args.metrics else None
     try:
-        run_forever(session, config)
+        session = transport.session_from_args(args)
+        try:
+            run_forever(session, config, metrics=server)
+        finally:
+            session.close()
     finally:
-        session.close()
+        if server is not None:
+            server.close()
     return 0
 
 

@@ -8,6 +8,7 @@ machine::
     slice = 1.0           # seconds per time slice: predict-only steps at least this often
     warmup = 30.0         # seconds of normal operation a baseline is learned from
     stale_after = 15.0    # no fresh evidence for this long: STALE (default: 3 x the agent's longest interval)
+    forget_after = 3600.0 # STALE and no evidence for this long: forgotten (0: never)
 
     [[components]]        # first match wins; glob over "robot/component" or "component"
     match = "*/planner*"
@@ -50,6 +51,10 @@ class ServiceSettings(_Strict):
     #: No fresh evidence for this long: STALE. None: three times the longest
     #: sampling interval the component's agent used lately, at least 15 s.
     stale_after: float | None = Field(default=None, gt=0)
+    #: A component without evidence for this long (and STALE) is forgotten:
+    #: its estimate, its share of the robot's state and its metrics series go.
+    #: 0 keeps every component for ever.
+    forget_after: float = Field(default=3600.0, ge=0)
     #: Components tracked at most; observations for more are counted and dropped.
     max_components: int = Field(default=100_000, ge=1)
     #: P(failure) from which an estimate is WARN (below the MAP alarm at 0.5).

@@ -24,6 +24,7 @@ time, ``now + wall_offset``, with the offset kept current by the service.
 from __future__ import annotations
 
 import logging
+import threading
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Iterable
@@ -41,11 +42,16 @@ log = logging.getLogger("qbfd.diagnoser")
 @dataclass
 class ComponentCounters:
     observations: int = 0
+    applied: int = 0  # observations whose evidence went into a plug-in step (not warm-up, not out of order)
     agent_restarts: int = 0
     seq_gaps: int = 0  # observations lost between agent and diagnoser (seq jumps)
     out_of_order: int = 0
     plugin_errors: int = 0
     predict_steps: int = 0
+
+    def add(self, other: "ComponentCounters") -> None:
+        for name in self.__dataclass_fields__:
+            setattr(self, name, getattr(self, name) + getattr(other, name))
 
 
 @dataclass
@@ -84,6 +90,12 @@ class DiagnosisEngine:
         self.agents_gone: set[str] = set()
         self.wall_offset = 0.0  # wall time minus monotonic time; see the module docstring
         self.refused_components = 0  # beyond max_components: counted, not tracked
+        #: the counters of forgotten components, so that totals over all
+        #: components never go down (see :meth:`counter_totals`)
+        self.forgotten = ComponentCounters()
+        # taken only to forget and to add up totals (never per observation),
+        # so that a component being forgotten is counted once, not twice or never
+        self._totals_lock = threading.Lock()
 
     # ----------------------------------------------------------- evidence
     def observe(self, obs: Observation, now: float) -> Estimate | None:
@@ -129,7 +141,10 @@ class DiagnosisEngine:
                 return self._publish(comp, self._warmup_estimate(comp, now, obs))
         assert comp.plugin is not None
         names = comp.plugin.model.observation_names
-        estimate = self._step(comp, {k: v for k, v in comp.deriver.gate(evidence).items() if k in names}, now, obs.seq)
+        used = {k: v for k, v in comp.deriver.gate(evidence).items() if k in names}
+        if used:
+            c.applied += 1
+        estimate = self._step(comp, used, now, obs.seq)
         self._adapt(comp, evidence, estimate, now)
         return estimate
 
@@ -150,6 +165,37 @@ class DiagnosisEngine:
             elif comp.plugin is None and comp.estimate is not None and now - comp.last_publish >= slice_s:
                 out.append(self._publish(comp, self._restamp(comp, now)))
         return out
+
+    def forget(self, now: float) -> list[Component]:
+        """Drop the components without evidence for ``forget_after`` seconds; returns them.
+
+        A component that went away (its agent stopped, or no longer watches
+        it) is STALE first and forgotten later, so that what is published
+        about the fleet, and the series of the metrics endpoint, do not grow
+        forever with components that are gone. One that comes back later
+        starts again with a warm-up.
+        """
+        limit = self.settings.forget_after
+        if not limit:
+            return []
+        gone = [c for c in self.components.values() if now - c.last_evidence > limit and self._is_stale(c, now)]
+        for comp in gone:
+            with self._totals_lock:
+                del self.components[(comp.robot, comp.name)]
+                self.forgotten.add(comp.counters)
+            log.info("forgot %s/%s: no evidence for %.0f s", comp.robot, comp.name, now - comp.last_evidence)
+        return gone
+
+    def counter_totals(self) -> ComponentCounters:
+        """The counters summed over every component ever tracked, forgotten ones included."""
+        total = ComponentCounters()
+        with self._totals_lock:
+            total.add(self.forgotten)
+            # one C call, so a component the loop adds meanwhile cannot break the iteration
+            components = list(self.components.values())
+        for comp in components:
+            total.add(comp.counters)
+        return total
 
     def agent_alive(self, robot: str, alive: bool, now: float) -> list[Estimate]:
         """The robot's agent liveliness token appeared or vanished."""

@@ -24,7 +24,7 @@ import signal
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import zenoh
 
@@ -33,6 +33,9 @@ from qbfd.common.errors import DecodeError, InvalidNameError
 from qbfd.common.schema import Estimate, FleetState, RobotState, decode_observation_fast, encode
 from qbfd.diagnoser.config import LoadedConfig
 from qbfd.diagnoser.engine import DiagnosisEngine
+
+if TYPE_CHECKING:
+    from qbfd.common.metrics import MetricsServer
 
 log = logging.getLogger("qbfd.diagnoser")
 
@@ -78,6 +81,8 @@ class DiagnoserService:
         self._history: dict[str, deque[bytes]] = {}
         self._levels: dict[tuple[str, str], tuple[str, str]] = {}
         self._dirty_states = True
+        #: the robot and fleet states last published, read by the metrics endpoint's thread
+        self.states: tuple[tuple[RobotState, ...], FleetState] | None = None
         self._stop: asyncio.Event | None = None
         self._declared: list[Any] = []
 
@@ -163,7 +168,29 @@ class DiagnoserService:
         self._latest[keys.FLEET_KEY] = payload
         self._put(keys.FLEET_KEY, payload)
         self._dirty_states = False
+        self.states = (tuple(robot_states), fleet)  # one assignment: a reader sees the old pair or the new
         return robot_states, fleet
+
+    def _forget(self, now: float) -> None:
+        """Components the engine forgets leave the answers to queries too; so do robots left with none."""
+        gone = self.engine.forget(now)
+        if not gone:
+            return
+        robots = set(self.engine.robots())
+        for comp in gone:
+            key = keys.estimate_key(comp.robot, comp.name)
+            self._latest.pop(key, None)
+            self._history.pop(key, None)
+            self._levels.pop((comp.robot, comp.name), None)
+            drop = [key, keys.hint_key(comp.robot, comp.name)]
+            if comp.robot not in robots:
+                self._latest.pop(keys.state_key(comp.robot), None)
+                drop.append(keys.state_key(comp.robot))
+            for k in drop:
+                pub = self._publishers.pop(k, None)
+                if pub is not None:
+                    pub.undeclare()
+        self._dirty_states = True
 
     def _handle(self, kind: str, key: str, payload: bytes, now: float) -> None:
         if kind == "agent":
@@ -222,9 +249,8 @@ class DiagnoserService:
     def _log_counters(self) -> None:
         c = self.counters
         trouble = c.dropped_queue_full + c.decode_errors + c.bad_keys + c.mismatched_keys + self.engine.refused_components
-        comps = self.engine.components.values()
-        gaps = sum(x.counters.seq_gaps for x in comps)
-        errors = sum(x.counters.plugin_errors for x in comps)
+        totals = self.engine.counter_totals()
+        gaps, errors = totals.seq_gaps, totals.plugin_errors
         (log.warning if trouble or errors else log.info)(
             "%d components; received %d, dropped (queue full) %d, undecodable %d, bad keys %d, "
             "key/payload mismatch %d, components refused %d, sequence gaps %d, plug-in errors %d, queries %d",
@@ -248,6 +274,7 @@ class DiagnoserService:
             # follow steps of the wall clock in the stamps only, never in elapsed time
             self.engine.wall_offset = self.wall() - now
             try:
+                self._forget(now)
                 for est in self.engine.tick(now):
                     self._emit_estimate(est)
                 self._emit_states(now)
@@ -297,14 +324,23 @@ class DiagnoserService:
                     pass
 
 
-def run_forever(session: zenoh.Session, config: LoadedConfig) -> None:
-    """Run until SIGINT/SIGTERM (the ``qbfd diagnoser`` command)."""
+def run_forever(session: zenoh.Session, config: LoadedConfig, metrics: MetricsServer | None = None) -> None:
+    """Run until SIGINT/SIGTERM (the ``qbfd diagnoser`` command), exposed on ``metrics`` if given."""
 
     async def main() -> None:
         service = DiagnoserService(session, config)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, service.stop)
-        await service.run()
+        if metrics is None:
+            await service.run()
+            return
+        from qbfd.diagnoser.metrics import register
+
+        probe = asyncio.create_task(register(service, metrics.registry).run())
+        try:
+            await service.run()
+        finally:
+            probe.cancel()
 
     asyncio.run(main())

@@ -1,0 +1,148 @@
+"""What the diagnoser's ``--metrics`` endpoint serves (names and labels: docs/service.md).
+
+:class:`DiagnoserCollector` reads the service's current state when
+Prometheus scrapes, on the HTTP server's thread: the estimate each tracked
+component holds, the robot and fleet states last published, and the
+counters the service and the engine keep anyway. So nothing is done per
+observation for the metrics, and a component the engine forgets has no
+series from the next scrape on. It only reads: references and integers
+taken under the GIL, dictionaries copied in one C call, the same discipline
+as the queryable's.
+
+:class:`LoopLagProbe` measures how late the event loop runs a timer, the
+delay any observation waiting in the queue suffers too.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import TYPE_CHECKING, Iterator
+
+from prometheus_client import Histogram
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector, CollectorRegistry
+
+from qbfd.diagnoser.recombination import LEVEL_RANK
+
+if TYPE_CHECKING:
+    from qbfd.diagnoser.service import DiagnoserService
+
+__all__ = ["DiagnoserCollector", "LoopLagProbe", "register"]
+
+#: Every level, in the order of LEVEL_RANK (OK < WARN < STALE < ERROR).
+LEVELS = tuple(sorted(LEVEL_RANK, key=LEVEL_RANK.__getitem__))
+
+#: Seconds: from "as on time" to "a slice late" and beyond.
+LAG_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+
+class DiagnoserCollector(Collector):
+    """The diagnosis (per component, robot, fleet) and the diagnoser's own health, read at scrape time."""
+
+    def __init__(self, service: DiagnoserService) -> None:
+        self.service = service
+
+    def collect(self) -> Iterator[Metric]:
+        yield from self._components()
+        yield from self._robots_and_fleet()
+        yield from self._health()
+
+    def _components(self) -> Iterator[Metric]:
+        labels = ["robot", "component"]
+        p_failure = GaugeMetricFamily("qbfd_component_p_failure", "P(failure) of the component's latest estimate", labels=labels)
+        posterior = GaugeMetricFamily(
+            "qbfd_component_posterior", "P(state) of the latest estimate, per root cause (none while warming up)",
+            labels=[*labels, "state"],
+        )
+        level = GaugeMetricFamily(
+            "qbfd_component_level", "1 for the component's current level, 0 for the others", labels=[*labels, "level"]
+        )
+        stale = GaugeMetricFamily("qbfd_component_stale", "1 while the component has no fresh evidence", labels=labels)
+        # one C call: the loop may add or forget components meanwhile
+        for comp in list(self.service.engine.components.values()):
+            est = comp.estimate
+            if est is None:
+                continue
+            ids = [est.robot, est.component]
+            p_failure.add_metric(ids, est.p_failure)
+            for state, p in est.posterior.items():
+                posterior.add_metric([*ids, state], p)
+            for name in LEVELS:
+                level.add_metric([*ids, name], 1.0 if est.level == name else 0.0)
+            stale.add_metric(ids, 1.0 if est.stale else 0.0)
+        yield from (p_failure, posterior, level, stale)
+
+    def _robots_and_fleet(self) -> Iterator[Metric]:
+        states = self.service.states
+        if states is None:  # nothing published yet: no series rather than made-up ones
+            return
+        robots, fleet = states
+        p_failure = GaugeMetricFamily("qbfd_robot_p_failure", "P(robot failed), recombined over its structure", labels=["robot"])
+        level = GaugeMetricFamily("qbfd_robot_level", "1 for the robot's current level, 0 for the others", labels=["robot", "level"])
+        for rs in robots:
+            p_failure.add_metric([rs.robot], rs.p_failure)
+            for name in LEVELS:
+                level.add_metric([rs.robot, name], 1.0 if rs.level == name else 0.0)
+        yield p_failure
+        yield level
+        yield GaugeMetricFamily("qbfd_fleet_p_failure", "P(fleet failed), recombined over its robots", value=fleet.p_failure)
+        yield GaugeMetricFamily("qbfd_fleet_expected_failed", "expected number of failed robots", value=fleet.expected_failed)
+
+    def _health(self) -> Iterator[Metric]:
+        service = self.service
+        engine = service.engine
+        c = service.counters
+        totals = engine.counter_totals()
+        yield CounterMetricFamily(
+            "qbfd_observations_received", "observations taken off the queue (before any check)", value=c.received
+        )
+        yield CounterMetricFamily(
+            "qbfd_observations_applied", "observations whose evidence went into a plug-in step", value=totals.applied
+        )
+        refused = CounterMetricFamily("qbfd_observations_refused", "observations not used, by reason", labels=["reason"])
+        for reason, count in (
+            ("undecodable", c.decode_errors),
+            ("bad_key", c.bad_keys),
+            ("key_mismatch", c.mismatched_keys),
+            ("out_of_order", totals.out_of_order),
+            ("too_many_components", engine.refused_components),
+        ):
+            refused.add_metric([reason], count)
+        yield refused
+        yield CounterMetricFamily(
+            "qbfd_observation_seq_gaps", "observations lost between agents and the diagnoser (jumps of seq)",
+            value=totals.seq_gaps,
+        )
+        yield CounterMetricFamily("qbfd_plugin_errors", "plug-in steps that raised or returned an invalid estimate", value=totals.plugin_errors)
+        yield CounterMetricFamily("qbfd_estimates_published", "estimates put on zenoh", value=c.estimates_published)
+        yield CounterMetricFamily("qbfd_queries", "zenoh queries answered", value=c.queries)
+        yield GaugeMetricFamily("qbfd_queue_depth", "samples waiting between zenoh's threads and the loop", value=len(service._queue))
+        yield CounterMetricFamily("qbfd_queue_dropped", "samples dropped because the queue was full", value=c.dropped_queue_full)
+        yield GaugeMetricFamily("qbfd_components", "components tracked", value=len(engine.components))
+
+
+class LoopLagProbe:
+    """A timer on the event loop every ``period`` s; how late it fires goes into ``qbfd_event_loop_lag_seconds``."""
+
+    def __init__(self, registry: CollectorRegistry, period: float = 0.25) -> None:
+        self.period = period
+        self.histogram = Histogram(
+            "qbfd_event_loop_lag_seconds",
+            "how late the diagnoser's event loop ran a timer (the wait of everything queued for it)",
+            buckets=LAG_BUCKETS,
+            registry=registry,
+        )
+
+    async def run(self) -> None:
+        """Until cancelled."""
+        while True:
+            due = time.monotonic() + self.period
+            await asyncio.sleep(self.period)
+            self.histogram.observe(max(0.0, time.monotonic() - due))
+
+
+def register(service: DiagnoserService, registry: CollectorRegistry) -> LoopLagProbe:
+    """Expose ``service`` on ``registry``; the probe returned is to be run on the service's loop."""
+    registry.register(DiagnoserCollector(service))
+    return LoopLagProbe(registry)
