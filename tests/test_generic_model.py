@@ -101,6 +101,16 @@ def test_stall_needs_demand_and_is_absent_without_it():
     assert demand_driven(BACKEND_IDLE) and not demand_present(BACKEND_IDLE) and demand_present(BACKEND_LOCKED)
 
 
+def test_spin_is_a_busy_core_without_a_single_voluntary_switch():
+    """spin is 1 at a quarter of a core or more with no voluntary switch, 0 otherwise, absent without both metrics."""
+    d = EvidenceDeriver(["spin"])
+    assert d.derive(0, {"cpu": 97.0, "ctx_voluntary_rate": 0.0})["spin"] == 1.0
+    assert d.derive(1, {"cpu": 25.0, "ctx_voluntary_rate": 0.0})["spin"] == 1.0
+    assert d.derive(2, {"cpu": 97.0, "ctx_voluntary_rate": 12.0})["spin"] == 0.0  # a job that waits on its I/O
+    assert d.derive(3, {"cpu": 3.0, "ctx_voluntary_rate": 0.0})["spin"] == 0.0  # idle, or blocked
+    assert "spin" not in d.derive(4, {"cpu": 97.0})
+
+
 def test_a_backend_waiting_for_its_client_is_ok_and_one_waiting_for_a_lock_is_a_deadlock(engine):
     """Both wait in epoll with no cpu and no switches; only the unanswered query tells them apart."""
     feed = Feed(engine, "backend")

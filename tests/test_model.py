@@ -348,6 +348,24 @@ def test_learned_failure_free_row_is_the_histogram_mixed_with_noise(tmp_path):
     close(rate.cpt[1], [0.45, 0.45, 0.05, 0.05])
 
 
+def test_learned_above_moves_mass_to_the_levels_the_warm_up_never_reached(tmp_path):
+    """learned_above a: the levels above the highest one seen get a in total, taken from the seen levels in proportion."""
+    spec = load_model(write(tmp_path, RELATIVE))
+    spec.observations["rate"] = spec.observations["rate"].model_copy(update={"learned_above": 0.2})
+    # samples 4, 5, 10 x4 -> edges [1, 5, 20], counts [0, 1, 5, 0]: 'high' never seen
+    baseline = Baseline({"rate": [4.0, 5.0, 10.0, 10.0, 10.0, 10.0]})
+    row = compile_model(spec, baseline).model.observation("rate").cpt[0]
+    plain = 0.9 * np.array([0, 1, 5, 0]) / 6 + 0.025
+    # the seen levels zero..normal (shares 0.025, 0.175, 0.775: 0.975 in all) give 0.2 in proportion
+    expected = np.concatenate([plain[:3] * (1 - 0.2 / plain[:3].sum()), [plain[3] + 0.2]])
+    close(row, expected)
+    assert abs(row.sum() - 1.0) < 1e-12
+    # the top level seen: nothing to move
+    seen_top = Baseline({"rate": [4.0, 5.0, 10.0, 10.0, 10.0, 30.0]})
+    close(compile_model(spec, seen_top).model.observation("rate").cpt[0],
+          0.9 * np.array([0, 1, 4, 1]) / 6 + 0.025)
+
+
 def test_learned_row_for_absolute_bins(tmp_path):
     """A learned absolute observation histograms the samples over its fixed edges."""
     # beat: edges [0.5], K = 2, noise 0.05; samples 1, 1, 1, 0 -> counts [1, 3], n = 4
