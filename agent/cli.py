@@ -12,7 +12,7 @@ import argparse
 import logging
 import sys
 
-from qbfd.common import metrics, transport
+from qbfd.common import logs, metrics, transport
 from qbfd.common.errors import QbfdError
 from qbfd.common.argtypes import seconds
 
@@ -59,28 +59,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rate = parser.add_argument_group("sampling")
     rate.add_argument("--min-interval", metavar="S", type=seconds, default=None, help="fastest sampling interval (default 1.0)")
     rate.add_argument("--max-interval", metavar="S", type=seconds, default=None, help="slowest sampling interval (default 5.0)")
+    # short forms of --log-level (qbfd.common.logs), which every command takes
     output = parser.add_mutually_exclusive_group()
-    output.add_argument("-v", "--verbose", action="store_true", help="log debug messages too")
-    output.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
+    output.add_argument("-v", "--verbose", dest="log_level", action="store_const", const="DEBUG",
+                        default=argparse.SUPPRESS, help="the same as --log-level DEBUG")
+    output.add_argument("-q", "--quiet", dest="log_level", action="store_const", const="WARNING",
+                        default=argparse.SUPPRESS, help="the same as --log-level WARNING")
     metrics.add_arguments(parser, example_port=9465)
     transport.add_arguments(parser)
 
 
-def _configure_logging(args: argparse.Namespace) -> None:
+def _log_without_blocking() -> None:
+    """Send the log (set up by qbfd.cli, in its format) through the agent's never-blocking stderr.
+
+    It is the same output as the children's stderr: a stalled stderr must
+    not stop the loop on a log message either (its thread waits until the
+    children are spawned, see run).
+    """
     from qbfd.agent.console import LogStream, agent_output
 
-    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
-    logger = logging.getLogger("qbfd.agent")
-    logger.setLevel(level)
-    if not logger.handlers:
-        # through the same never-blocking output as the children's stderr:
-        # a stalled stderr must not stop the loop on a log message either
-        # (its thread waits until the children are spawned, see run)
-        output = agent_output(sys.stderr, started=False)
-        handler = logging.StreamHandler(LogStream(output) if output is not None else sys.stderr)
-        handler.setFormatter(logging.Formatter("qbfd agent: %(levelname)s: %(message)s"))
-        logger.addHandler(handler)
-        logger.propagate = False
+    output = agent_output(sys.stderr, started=False)
+    if output is not None:
+        logs.set_stream(LogStream(output))
 
 
 def _raise_descriptor_limit(ceiling: int = 65536) -> None:
@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     from qbfd.agent.service import Agent, StopSignal, stop_children
     from qbfd.agent.supervisor import spawn
 
-    _configure_logging(args)
+    _log_without_blocking()
     agent_output(sys.stdout, started=False)  # for the children's stdout, once they are spawned
     stop = StopSignal()
     stop.install()

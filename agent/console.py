@@ -246,9 +246,13 @@ class PipeRelay:
     opened it closes it.
     """
 
-    def __init__(self, fd: int, out: ConsoleOutput | BinaryIO | None, label: str) -> None:
+    def __init__(self, fd: int, out: ConsoleOutput | BinaryIO | None, label: str, prefix: bytes = b"") -> None:
         self.fd = fd
         self.label = label
+        #: written before every line passed on (the component's name), so
+        #: that interleaved children and the agent's own log can be told apart
+        self.prefix = prefix
+        self._line_start = True
         #: complete lines seen so far (cumulative)
         self.lines = 0
         #: true once the pipe has reached end of file
@@ -257,9 +261,25 @@ class PipeRelay:
         self._partial = b""
         os.set_blocking(fd, False)
 
+    def _prefixed(self, data: bytes) -> bytes:
+        """``data`` with :attr:`prefix` before each line it starts (a long line cut short continues unprefixed)."""
+        out = bytearray()
+        start = 0
+        while start < len(data):
+            end = data.find(b"\n", start)
+            end = len(data) if end < 0 else end + 1
+            if self._line_start:
+                out += self.prefix
+            out += data[start:end]
+            self._line_start = data[end - 1] == 0x0A
+            start = end
+        return bytes(out)
+
     def _write(self, data: bytes) -> None:
         if self._out is None or not data:
             return
+        if self.prefix:
+            data = self._prefixed(data)
         if isinstance(self._out, ConsoleOutput):
             self._out.write(data)  # queued or dropped, never waited for
             return

@@ -53,6 +53,7 @@ class Child:
         argv: list[str],
         stdout: ConsoleOutput | BinaryIO | None,
         stderr: ConsoleOutput | BinaryIO | None,
+        prefix: bytes = b"",
     ) -> None:
         self.component = component
         self.argv = argv
@@ -74,8 +75,8 @@ class Child:
             raise ConfigError(f"component {component}: cannot start {command}: {reason}") from None
         assert self.process.stdout is not None and self.process.stderr is not None
         self.relays = (
-            PipeRelay(self.process.stdout.fileno(), stdout, f"component {component} stdout"),
-            PipeRelay(self.process.stderr.fileno(), stderr, f"component {component} stderr"),
+            PipeRelay(self.process.stdout.fileno(), stdout, f"component {component} stdout", prefix),
+            PipeRelay(self.process.stderr.fileno(), stderr, f"component {component} stderr", prefix),
         )
         self.pid = self.process.pid
         self._reported_exit = False
@@ -196,5 +197,11 @@ class Child:
 
 
 def spawn(component: str, argv: list[str]) -> Child:
-    """Start ``argv`` as component ``component``, its output passed through the agent's (never blocking)."""
-    return Child(component, argv, agent_output(sys.stdout), agent_output(sys.stderr))
+    """Start ``argv`` as component ``component``, its output passed through the agent's (never blocking).
+
+    Each line passed on starts with ``[component] ``: the lines of every
+    child and the agent's own log share two streams (one journal under
+    systemd), and a child's line cannot pass for a log priority there
+    (journald reads a leading ``<N>`` as one).
+    """
+    return Child(component, argv, agent_output(sys.stdout), agent_output(sys.stderr), f"[{component}] ".encode())

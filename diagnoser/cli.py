@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 
 from qbfd.common import metrics, transport
@@ -20,7 +19,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--stale-after", type=float, default=None, metavar="S", help="no evidence for S seconds: STALE (default: 3 x the agent's longest recent interval, at least 15)"
     )
-    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
     metrics.add_arguments(parser, example_port=9464)
     transport.add_arguments(parser)
 
@@ -29,7 +27,6 @@ def run(args: argparse.Namespace) -> int:
     from qbfd.diagnoser.config import load_config
     from qbfd.diagnoser.service import run_forever
 
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     config = load_config(
         args.config,
         overrides={"warmup": args.warmup, "slice": args.slice, "stale_after": args.stale_after},

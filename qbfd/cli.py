@@ -6,7 +6,9 @@ in the module :data:`COMMANDS` names; that module is imported only when its
 command runs, so ``qbfd --help`` and ``qbfd model check`` do not pay for
 zenoh or numpy start-up they do not use. ``python -m qbfd.agent`` and
 ``python -m qbfd.diagnoser`` come through :func:`main` as well, so every
-way in shares one error handling.
+way in shares one error handling, and one logging set-up: every command
+takes ``--log-level`` and ``--log-format`` (:mod:`qbfd.common.logs`), applied
+here before it runs.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import sys
 from typing import Sequence
 
 from qbfd import __version__
+from qbfd.common import logs
 from qbfd.common.errors import QbfdError
 from qbfd.common.process import die_with_parent_from_env
 
@@ -38,6 +41,19 @@ COMMANDS = [
 ]
 
 
+def _leaves(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """The parsers that end a command line: ``parser``, or those of its actions (``model check``).
+
+    Options shared by every command go on these only: on a parser with
+    actions too, the action's default would overwrite the value given before it.
+    """
+    actions = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not actions:
+        return [parser]
+    unique = {id(p): p for a in actions for p in a.choices.values()}  # an alias names the same parser
+    return [leaf for p in unique.values() for leaf in _leaves(p)]
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The whole parser; a floor's module is imported only for ``command`` (all when None)."""
     parser = argparse.ArgumentParser(
@@ -54,6 +70,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         module_name, _, prefix = target.partition(":")
         module = importlib.import_module(module_name)
         getattr(module, f"add_{prefix}arguments")(p)
+        for leaf in _leaves(p):  # the same --log-level and --log-format on every command
+            logs.add_arguments(leaf)
         p.set_defaults(func=getattr(module, f"run_{prefix}".rstrip("_")))
     return parser
 
@@ -68,6 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(command if command in {name for name, _, _ in COMMANDS} else "")
     args = parser.parse_args(argv)
+    logs.configure(args.log_level, args.log_format)
     try:
         return int(args.func(args) or EXIT_OK)
     except BrokenPipeError:

@@ -296,7 +296,6 @@ def run_inject(args: argparse.Namespace) -> int:
 
 
 def run_robot(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     connect = args.connect or [transport.DEFAULT_ENDPOINT]
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -202,7 +202,7 @@ def _child_pid(pid: int) -> int | None:
 
 
 def test_exec_passes_output_through_and_counts_console_rate(router: Router, cleanup):
-    """A supervised child's stdout and stderr lines reach the agent's own, and console_rate counts them."""
+    """A supervised child's stdout and stderr lines reach the agent's own, named by the component, and console_rate counts them."""
     agents, _others, closers = cleanup
     robot = "live2"
     observations = router.observations(robot, "talker")
@@ -223,9 +223,11 @@ def test_exec_passes_output_through_and_counts_console_rate(router: Router, clea
     items = observations.wait(lambda items: items if len(items) >= 3 else None, "three observations")
     rates = [o.metrics["console_rate"] for o in items[1:3]]
     assert all(14.0 <= rate <= 24.0 for rate in rates), rates  # 20 lines/s
-    wait_for(lambda: "talker line 10" in agent.stdout, what="the child's stdout on the agent's")
-    assert "to stderr, once" in agent.stderr
-    numbers = [int(line.split()[-1]) for line in agent.stdout if line.startswith("talker line")]
+    wait_for(lambda: "[talker] talker line 10" in agent.stdout, what="the child's stdout on the agent's")
+    assert "[talker] to stderr, once" in agent.stderr
+    out = list(agent.stdout)
+    numbers = [int(line.split()[-1]) for line in out if line.startswith("[talker] talker line")]
+    assert len(numbers) == len(out)  # every line is the child's, named once
     assert numbers == list(range(len(numbers)))  # whole lines, in order, none lost
 
 
