@@ -6,6 +6,7 @@ import argparse
 
 from qbfd.common import transport
 from qbfd.common.argtypes import positive, seconds
+from qbfd.common.metrics import listen_address
 
 COMMANDS = ("deadlock", "endless_loop", "crash", "recover")
 
@@ -38,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     demo.add_argument("--run-dir", default="out/demo", help="logs and results (default out/demo)")
     demo.add_argument("--no-view", action="store_true", help="do not draw the live view")
     demo.add_argument("--port", type=int, default=None, help="router port (default: a free one)")
+    demo.add_argument("--web", type=listen_address, default=None, metavar="HOST:PORT",
+                      help="also serve the live web page there (qbfd web), e.g. 127.0.0.1:8080")
     demo.set_defaults(sim_func="qbfd.sim.demo:run_demo")
 
 

@@ -255,6 +255,9 @@ def run_demo(args: argparse.Namespace) -> int:
                 ],
             )
             children.start(f"agent-{robot}", agent_args(robot, endpoint, run_dir))
+        if args.web is not None:
+            children.start("web", ["web", "--listen", str(args.web), "--connect", endpoint])
+            print(f"qbfd demo: live page on http://{args.web}/", flush=True)
         observer = open_session("client", connect=[endpoint])
         subs = [
             observer.declare_subscriber("sim/*/*/truth", scorer.on_truth),

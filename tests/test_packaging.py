@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import urllib.request
 import zipfile
 from pathlib import Path
 
@@ -17,10 +18,10 @@ from tests.live import ROOT, stop_group, wait_for
 
 #: repository folder -> import package it installs as
 FLOORS = {"qbfd": "qbfd", "common": "qbfd.common", "agent": "qbfd.agent", "diagnoser": "qbfd.diagnoser",
-          "sim": "qbfd.sim", "bench": "qbfd.bench"}
-OLD_TOP_LEVEL = {"common", "agent", "diagnoser", "sim", "bench"}
+          "sim": "qbfd.sim", "bench": "qbfd.bench", "web": "qbfd.web"}
+OLD_TOP_LEVEL = {"common", "agent", "diagnoser", "sim", "bench", "web"}
 #: what qbfd.common may not import: every floor above it
-ABOVE_COMMON = ("qbfd.agent", "qbfd.diagnoser", "qbfd.sim", "qbfd.bench", "qbfd.cli")
+ABOVE_COMMON = ("qbfd.agent", "qbfd.diagnoser", "qbfd.sim", "qbfd.bench", "qbfd.web", "qbfd.cli")
 
 
 def _python_files() -> list[Path]:
@@ -81,6 +82,8 @@ def test_wheel_holds_one_package_with_every_module_and_data_file(dist: Path):
                 for folder in FLOORS for p in (ROOT / folder).rglob("*")
                 if p.is_file() and p.suffix in {".py", ".toml", ".json"} and "__pycache__" not in p.parts}
     expected |= {"qbfd/agent/README.md"}
+    expected |= {f"qbfd/web/static/{p.name}" for p in (ROOT / "web" / "static").iterdir()}  # the page, no build step
+    assert {"qbfd/web/static/index.html", "qbfd/web/static/app.js", "qbfd/web/static/style.css"} <= expected
     assert "qbfd/common/models/generic.toml" in expected and "qbfd/sim/fixtures/process_states.json" in expected
     assert sorted(expected - names) == []
 
@@ -130,6 +133,19 @@ def test_wheel_in_a_fresh_virtualenv_runs_the_service(dist: Path, tmp_path: Path
         rows = wait_for(estimate, timeout=60, what="an estimate of r1/worker from the installed wheel",
                         interval=0.5)
         assert rows[0]["robot"] == "r1"
+        # the web page's files come from the wheel's package data
+        web_port = free_tcp_port()
+        start("web", "--listen", f"127.0.0.1:{web_port}", "--connect", endpoint)
+
+        def page(path: str) -> bytes | None:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{web_port}{path}", timeout=2) as r:
+                    return r.read()
+            except OSError:
+                return None
+
+        assert b"/app.js" in wait_for(lambda: page("/"), timeout=30, what="the page from the installed wheel")
+        assert b"EventSource" in page("/app.js")
         assert all(p.poll() is None for p in procs), [p.returncode for p in procs]
     finally:
         for p in reversed(procs):

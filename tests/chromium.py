@@ -1,0 +1,132 @@
+"""Headless Chromium for tests: Debian's ``chromium``, installed by the set-up when missing, driven over DevTools.
+
+The DevTools protocol is JSON over a WebSocket: :class:`Browser` starts
+Chromium with ``--remote-debugging-port=0``, reads the port it chose from
+``DevToolsActivePort`` in its profile folder, and talks to its one page.
+"""
+
+from __future__ import annotations
+
+import base64
+import itertools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import urllib.request
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any
+
+from websockets.sync.client import connect
+
+from tests.live import wait_for
+
+APT_PACKAGES = ("chromium",)
+
+
+def chromium_binary() -> str:
+    """The path of ``chromium``; installed with apt-get first when it is not on PATH.
+
+    Raises AssertionError (a failure, not a skip) when it cannot be had: a
+    missing browser must not let the page's test pass unseen.
+    """
+    found = shutil.which("chromium")
+    if found:
+        return found
+    assert shutil.which("apt-get") and os.geteuid() == 0, (
+        "the web page test needs Debian's chromium: run as root on Debian (apt-get install chromium)"
+    )
+    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+    lock = ["-o", "DPkg::Lock::Timeout=600"]  # other set-ups may be installing at the same time
+    subprocess.run(["apt-get", *lock, "update", "-q"], env=env, check=True, capture_output=True, timeout=900)
+    subprocess.run(["apt-get", *lock, "install", "-y", "-q", *APT_PACKAGES], env=env, check=True,
+                   capture_output=True, timeout=1800)
+    found = shutil.which("chromium")
+    assert found, "apt-get installed chromium, yet it is not on PATH"
+    return found
+
+
+class Browser:
+    """One headless Chromium with one page, driven over the DevTools protocol (a context manager)."""
+
+    def __init__(self, binary: str, profile: Path, width: int = 1400, height: int = 900):
+        self.binary = binary
+        self.profile = profile
+        self.size = (width, height)
+        self._ids = itertools.count(1)
+        self.proc: subprocess.Popen | None = None
+        self._closing = ExitStack()
+        self.ws: Any = None
+
+    def __enter__(self) -> "Browser":
+        self.profile.mkdir(parents=True, exist_ok=True)
+        active = self.profile / "DevToolsActivePort"
+        active.unlink(missing_ok=True)  # a profile used before keeps the port of its last browser
+        self.log = open(self.profile / "chromium.log", "w")
+        self.proc = subprocess.Popen(
+            [self.binary, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+             "--no-first-run", "--no-default-browser-check", "--remote-debugging-port=0",
+             "--remote-debugging-address=127.0.0.1", f"--user-data-dir={self.profile}",
+             f"--window-size={self.size[0]},{self.size[1]}", "about:blank"],
+            stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True,
+        )
+        try:
+            port = wait_for(lambda: active.exists() and active.read_text().split("\n")[0].strip(), 60,
+                            "Chromium's DevToolsActivePort", interval=0.1)
+            targets = wait_for(lambda: [t for t in self._json(port, "list") or () if t["type"] == "page"], 20,
+                               "a page target", interval=0.1)
+            self.ws = self._closing.enter_context(
+                connect(targets[0]["webSocketDebuggerUrl"], max_size=None, open_timeout=20)
+            )
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    @staticmethod
+    def _json(port: str, what: str) -> Any:
+        """The DevTools HTTP endpoint's answer, or None while it does not answer yet."""
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/{what}", timeout=5) as r:
+                return json.load(r)
+        except OSError:
+            return None
+
+    def __exit__(self, *exc: Any) -> None:
+        self._closing.close()
+        if self.proc is not None and self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        self.log.close()
+
+    def send(self, method: str, timeout: float = 30.0, **params: Any) -> dict[str, Any]:
+        """One DevTools command and its result (events that come in between are skipped)."""
+        call_id = next(self._ids)
+        self.ws.send(json.dumps({"id": call_id, "method": method, "params": params}))
+        while True:
+            msg = json.loads(self.ws.recv(timeout=timeout))
+            if msg.get("id") == call_id:
+                if "error" in msg:
+                    raise RuntimeError(f"DevTools {method}: {msg['error']}")
+                return msg["result"]
+
+    def navigate(self, url: str) -> None:
+        self.send("Page.navigate", url=url)
+
+    def evaluate(self, expression: str) -> Any:
+        """The value of a JavaScript expression in the page (JSON-serialisable values)."""
+        result = self.send("Runtime.evaluate", expression=expression, returnByValue=True)
+        if "exceptionDetails" in result:
+            raise RuntimeError(f"in the page: {result['exceptionDetails']}")
+        return result["result"].get("value")
+
+    def screenshot(self, path: Path) -> Path:
+        data = self.send("Page.captureScreenshot", format="png")["data"]
+        path.write_bytes(base64.b64decode(data))
+        return path

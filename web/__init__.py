@@ -1,0 +1,1 @@
+"""``qbfd web``: a live web page of the fleet, another zenoh client beside the diagnoser."""
