@@ -40,8 +40,8 @@ absent when either is not measured), ``blocked`` (share of threads that
 wait on a lock, a timer or the disk, or are stopped: no thread free to
 take work) and
 ``growth`` (the steepest steady growth of private memory (relative to the
-whole resident set), threads or descriptors, per minute, over the last
-minute and a half: a leak).
+whole resident set, and at least 4 MiB a minute), threads or descriptors
+(at least one a minute), per minute, over the last 45 s: a leak).
 """
 
 from __future__ import annotations
@@ -111,9 +111,11 @@ IO_METRICS = ("write_bytes_rate", "read_bytes_rate")
 PROGRESS_METRICS = OUTPUT_METRICS + IO_METRICS
 #: Thread states in which no thread is free to take new work.
 BLOCKED_STATES = ("threads_lock_wait", "threads_timer_sleep", "threads_disk_wait", "threads_stopped")
-#: Levels whose growth is a leak; private memory where the agent sends it
-#: (a database backend's RSS grows for minutes as it touches shared buffers).
-GROWING_METRICS = ("memory_private", "threads", "fds")
+#: Levels whose growth is a leak, with the least growth per minute that
+#: counts: private memory where the agent sends it (a database backend's RSS
+#: grows for minutes as it touches shared buffers), relative to the whole
+#: resident set; a thread or a descriptor more every minute.
+GROWING_METRICS = {"memory_private": 4.0 * 2**20, "threads": 1.0, "fds": 1.0}
 
 #: Derived observations: name -> what it means (for ``qbfd model check`` and docs).
 DERIVED = {
@@ -157,20 +159,23 @@ def demand_present(evidence: Mapping[str, float]) -> bool:
 
 
 class _Trend:
-    """Relative growth per minute of one level over a window, if it grew steadily.
+    """Growth per minute of one level over a window, relative to its scale, if it grew steadily and enough.
 
     Steadily: at least 3/4 of the steps between samples did not go down (a
     leak only ever grows; a working set that breathes goes up and down), and
     the least-squares slopes of all three thirds of the window (by time) are
     positive; the smallest counts. A one-off job that grew the level once
-    lifts one third, or two: the others stay flat. Needs two thirds of the
-    window and two samples in every third.
+    lifts one third, or two: the others stay flat. Enough: that smallest
+    slope is at least ``floor`` per minute in absolute terms (a cache filling
+    up by a megabyte a minute is no leak worth an alarm, whatever its share).
+    Needs two thirds of the window and two samples in every third.
     """
 
-    __slots__ = ("window", "points")
+    __slots__ = ("window", "floor", "points")
 
-    def __init__(self, window: float):
+    def __init__(self, window: float, floor: float = 0.0):
         self.window = window
+        self.floor = floor
         self.points: deque[tuple[float, float, float]] = deque()
 
     def add(self, t: float, value: float, scale: float | None = None) -> float | None:
@@ -194,20 +199,22 @@ class _Trend:
             thirds[min(2, int(3 * (point[0] - start) / span))].append(point)
         if any(len(part) < 2 for part in thirds):
             return None
-        return max(0.0, min(_relative_slope(part) for part in thirds))
+        slope = min(_slope(part) for part in thirds)
+        mean_scale = sum(p[2] for p in listed) / len(listed)
+        if slope < self.floor or slope <= 0 or mean_scale <= 0:
+            return 0.0
+        return slope / mean_scale
 
 
-def _relative_slope(points: list[tuple[float, float, float]]) -> float:
-    """Least-squares slope of ``(t, value, scale)`` points per minute, relative to the mean scale (0 if not positive)."""
+def _slope(points: list[tuple[float, float, float]]) -> float:
+    """Least-squares slope of the values of ``(t, value, scale)`` points, per minute."""
     n = len(points)
     mean_t = sum(p[0] for p in points) / n
     mean_v = sum(p[1] for p in points) / n
-    mean_scale = sum(p[2] for p in points) / n
     var_t = sum((p[0] - mean_t) ** 2 for p in points)
-    if var_t <= 0 or mean_scale <= 0:
+    if var_t <= 0:
         return 0.0
-    slope = sum((p[0] - mean_t) * (p[1] - mean_v) for p in points) / var_t
-    return max(0.0, slope * 60.0 / mean_scale)
+    return sum((p[0] - mean_t) * (p[1] - mean_v) for p in points) / var_t * 60.0
 
 
 def _progress(evidence: Mapping[str, float]) -> list[float]:
@@ -241,13 +248,15 @@ class EvidenceDeriver:
         wanted: Iterable[str],
         quiet: Mapping[str, frozenset[int]] | None = None,
         bins: Mapping[str, object] | None = None,
-        trend_window: float = 90.0,
+        trend_window: float = 45.0,
     ):
         wanted = set(wanted)
         self.derive_stall = "stall" in wanted
         self.derive_blocked = "blocked" in wanted
         self.derive_spin = "spin" in wanted
-        self.trends = {m: _Trend(trend_window) for m in GROWING_METRICS} if "growth" in wanted else {}
+        self.trends = (
+            {m: _Trend(trend_window, floor) for m, floor in GROWING_METRICS.items()} if "growth" in wanted else {}
+        )
         self.quiet = dict(quiet or {})
         self.bins = dict(bins or {})
 

@@ -13,7 +13,11 @@ for bin k = [a_k, b_k) of width w_k (an unbounded outer bin has one edge and
 the width of its inner neighbour, as in the disturbance model). Far inside a
 bin this is the bin's own density, so on clean data the variant behaves like
 the paper's filter; near an edge the evidence is shared between the two
-levels instead of flipping. Filtering is otherwise the exact DBN filter.
+levels instead of flipping. An observation of two levels (one edge: a
+flag such as ``alive``, or a derived share or rate with a single threshold)
+has no bin width to measure noise by, so its reading is taken as its level,
+exactly as in the paper's filter. Filtering is otherwise the exact DBN
+filter.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ class _SoftObservation:
     """Precomputed bin bounds and noise of one observation."""
 
     def __init__(self, obs: CompiledObservation, noise_scale: float):
+        self.hard = obs if obs.n_bins == 2 else None  # no width to spread a reading over
         k = obs.n_bins
         edges = obs.edges
         self.lower = np.concatenate([[-math.inf], edges])
@@ -51,6 +56,8 @@ class _SoftObservation:
 
     def likelihood(self, z: float) -> np.ndarray:
         """P(z | root cause) for every state, shape (S,)."""
+        if self.hard is not None:
+            return self.hard.likelihood(z)
         k = len(self.width)
         per_level = np.empty(k)
         for i in range(k):

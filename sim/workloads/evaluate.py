@@ -10,8 +10,9 @@ Scored per slice (the latest estimate at every ``slice`` seconds), after the
 component's warm-up (its estimate has a posterior), except in the
 :data:`SETTLE` seconds after a failure ends: the program is back, but the
 agent samples it at its own pace (an interval of up to 5 s) and the filter
-needs a reading or two to see it well again, so an alarm lasting into that
-window is the tail of a true one. How long that tail is, is reported
+needs a reading or two to see it well again (a leak's growth, a third of
+its 45 s window), so an alarm lasting into that window is the tail of a
+true one. How long that tail is, is reported
 (``recovery``: from a failure's end to the first OK estimate):
 
 * false ERROR episodes: maximal runs of ERROR slices while the truth is healthy;
@@ -42,7 +43,7 @@ from qbfd.sim.workloads.base import HEALTHY
 
 METHODS = ("qbfd", "qbfd_soft", "fault_signature", "mmae")
 #: Seconds after a failure's end not scored (see the module docstring).
-SETTLE = 10.0
+SETTLE = 15.0
 
 
 @dataclass(frozen=True)
