@@ -54,7 +54,7 @@ def test_bad_program_names_are_refused_naming_the_flag():
 
 @pytest.mark.slow
 def test_short_suite_records_real_failures_and_evaluates_every_method(tmp_path):
-    """redis-server and a uvicorn service under load, watched by real agents; crash found by qbfd."""
+    """redis-server and a uvicorn service under load, watched by real agents; crash and loop found by qbfd, no false alarm."""
     programs = [RedisServer, UvicornService]
     summary = record(programs, tmp_path, {p.name: SHORT for p in programs}, seed=3)
     assert summary["errors"] == []
@@ -85,8 +85,11 @@ def test_short_suite_records_real_failures_and_evaluates_every_method(tmp_path):
     assert set(results) == {"redis", "uvicorn"}
     for name, by_method in results.items():
         assert set(by_method) == set(METHODS)
-        crash = next(f for f in by_method["qbfd"]["failures"] if f["failure"] == "crash")
-        assert crash["within"], (name, crash)  # a process that is gone is diagnosed as a crash
+        qbfd = by_method["qbfd"]
+        # a process that is gone is a crash, a runaway script or regex an endless loop, each while it lasts
+        assert all(f["within"] for f in qbfd["failures"]), (name, qbfd["failures"])
+        # going idle after its restart and the bursts after the loop are no failure
+        assert qbfd["false_error_episodes"] == 0, (name, qbfd["per_phase"])
         assert 0 <= by_method["qbfd"]["correctness"] <= 1
     assert "| redis | qbfd |" in (out / "results.md").read_text()
 
