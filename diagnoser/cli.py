@@ -64,14 +64,19 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
         default="qbfd",
         help="diagnosis method: qbfd (paper), qbfd_soft, fault_signature, mmae, or an installed plug-in",
     )
+    parser.add_argument(
+        "--summary", action="store_true",
+        help="print only the summary, on stdout (default: one JSON line per slice on stdout, the summary on stderr)",
+    )
 
 
 def run_replay(args: argparse.Namespace) -> int:
     from qbfd.common.model import load_any
-    from qbfd.diagnoser.replay import replay
+    from qbfd.diagnoser.replay import Summary, replay
 
     loaded = load_any(args.model)
     source = args.trace
+    summary = Summary()
     handle = sys.stdin if source == "-" else open(source, encoding="utf-8")
     try:
         for result in replay(
@@ -82,9 +87,19 @@ def run_replay(args: argparse.Namespace) -> int:
             warmup=args.warmup,
             plugin=args.plugin,
             notify=lambda m: print(f"replay: {m}", file=sys.stderr, flush=True),
+            summary=summary,
         ):
-            sys.stdout.write(json.dumps(result) + "\n")
+            if not args.summary:
+                sys.stdout.write(json.dumps(result) + "\n")
     finally:
         if handle is not sys.stdin:
             handle.close()
+    if not summary.lines:
+        print(f"replay: {source}: no trace lines, nothing replayed (docs/traces.md has the format)", file=sys.stderr)
+        return 1  # no data, as `qbfd get` without replies
+    sys.stdout.flush()
+    out = sys.stdout if args.summary else sys.stderr
+    print(f"replay: summary of {source}, model {loaded.source}, plug-in {args.plugin}", file=out)
+    for row in summary.format().splitlines():
+        print(f"  {row}", file=out)
     return 0

@@ -37,6 +37,7 @@ COMMANDS = [
     ("diagnoser", "qbfd.diagnoser.cli", "diagnose every component, publish estimates and robot/fleet state"),
     ("get", "qbfd.common.client:get_", "query estimates, robot or fleet state (zenoh get)"),
     ("watch", "qbfd.common.client:watch_", "live terminal view of the fleet"),
+    ("record", "qbfd.common.record:record_", "write live observations to a trace file that replay reads"),
     ("web", "qbfd.web.cli", "live web page of the fleet, pushed from zenoh (--listen HOST:PORT)"),
     ("sim", "qbfd.sim.cli", "simulated robots with real failures: run a robot, inject a failure"),
 ]

@@ -43,6 +43,7 @@ import zenoh
 from qbfd.common import keys, transport
 from qbfd.common.errors import ConfigError
 from qbfd.common.process import child_env
+from qbfd.common.trace import truth_key
 
 log = logging.getLogger("qbfd.sim")
 
@@ -70,10 +71,6 @@ DEFAULT_COMPONENTS = (
 
 def inject_key(robot: str, component: str) -> str:
     return f"sim/{robot}/{component}/inject"
-
-
-def truth_key(robot: str, component: str) -> str:
-    return f"sim/{robot}/{component}/truth"
 
 
 def component_command(robot: str, spec: ComponentSpec, connect: list[str]) -> list[str]:

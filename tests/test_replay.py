@@ -178,3 +178,112 @@ def test_generic_model_learns_baseline_from_warmup_and_diagnoses(tmp_path):
             wrong = [o["diagnosis"] for o in window if o["diagnosis"] != truth]
             assert not wrong, (truth, wrong)
         start = end
+
+
+def test_components_named_per_line_get_a_filter_each(tmp_path):
+    """Interleaved lines of two components replay exactly as each component's lines alone, named and with truth."""
+    raw = random_compiled(random.Random(3), 3, 2)
+    (tmp_path / "m.json").write_text(json.dumps(raw))
+    rng = random.Random(4)
+    rows = {
+        c: [{"t": 100.0 + i, "robot": "r1", "component": c, "obs": ev, "truth": raw["states"][i % 3]}
+            for i, ev in enumerate(random_evidence(rng, raw, 40))]
+        for c in ("a", "b")
+    }
+    mixed = write_trace(tmp_path / "mixed.jsonl", [row for pair in zip(rows["a"], rows["b"]) for row in pair])
+    proc = qbfd("replay", "--model", str(tmp_path / "m.json"), "--trace", str(mixed), "--slice", "1")
+    assert proc.returncode == 0, proc.stderr
+    out = [json.loads(line) for line in proc.stdout.splitlines()]
+    for c in ("a", "b"):
+        alone = write_trace(tmp_path / f"{c}.jsonl", [{k: v for k, v in r.items() if k not in ("robot", "component")}
+                                                       for r in rows[c]])
+        single = qbfd("replay", "--model", str(tmp_path / "m.json"), "--trace", str(alone), "--slice", "1")
+        expected = [json.loads(line) for line in single.stdout.splitlines()]
+        mine = [o for o in out if o["component"] == c]
+        assert all(o["robot"] == "r1" for o in mine)
+        assert [{k: v for k, v in o.items() if k not in ("robot", "component")} for o in mine] == expected
+        assert [o["truth"] for o in mine] == [r["truth"] for r in rows[c]]
+
+
+def test_summary_counts_lines_slices_shares_and_correctness(tmp_path):
+    """The summary's numbers, per component and in all, are those of the results printed (counted here again)."""
+    model = tmp_path / "m.toml"
+    model.write_text(
+        """
+[model]
+name = "pump"
+[observations.rate]
+levels = ["zero", "normal"]
+edges = [1.0]
+[root_causes.stuck]
+occurrence = 0.01
+mttr = 20.0
+effects = { rate = "zero" }
+"""
+    )
+    rows = []
+    for i in range(30):  # pump a: 20 s working, 10 s stuck; pump b works throughout; two lines a second
+        for half in (0.0, 0.5):
+            stuck = i >= 20
+            rows.append({"t": i + half, "component": "a", "obs": {"rate": 0.0 if stuck else 2.0},
+                         "truth": "stuck" if stuck else "ok"})
+            rows.append({"t": i + half, "component": "b", "obs": {"rate": 2.0}, "truth": "ok"})
+    trace = write_trace(tmp_path / "t.jsonl", rows)
+    proc = qbfd("replay", "--model", str(model), "--trace", str(trace), "--slice", "1", "--summary")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0] == f"replay: summary of {trace}, model {model}, plug-in qbfd"
+    summary = dict(line.strip().split(": ", 1) for line in lines[1:])
+    assert summary["b"] == "60 lines, 30 slices (0 warm-up, 30 diagnosed); diagnosis ok 100.0%; correct 100.0% of 30 slices with truth (ok 100.0% of 30)"
+    # pump a: the per-slice results, counted independently of the summary's code
+    results = [json.loads(x) for x in qbfd("replay", "--model", str(model), "--trace", str(trace), "--slice", "1").stdout.splitlines()]
+    a = [r for r in results if r["component"] == "a"]
+    assert len(a) == 30
+    stuck = sum(r["diagnosis"] == "stuck" for r in a)
+    correct = sum(r["diagnosis"] == r["truth"] for r in a)
+    hits = {s: sum(r["diagnosis"] == s for r in a if r["truth"] == s) for s in ("ok", "stuck")}
+    assert 8 <= stuck <= 10 and hits["ok"] == 20  # the stuck stretch is found within two slices
+    assert summary["a"] == (
+        f"60 lines, 30 slices (0 warm-up, 30 diagnosed); diagnosis ok {(30 - stuck) / 30:.1%}, stuck {stuck / 30:.1%}; "
+        f"correct {correct / 30:.1%} of 30 slices with truth (ok {hits['ok'] / 20:.1%} of 20, stuck {hits['stuck'] / 10:.1%} of 10)"
+    )
+    assert summary["all"].startswith("2 components, 120 lines, 60 slices (0 warm-up, 60 diagnosed)")
+    assert f"correct {(correct + 30) / 60:.1%} of 60 slices with truth" in summary["all"]
+
+
+def test_summary_goes_to_stderr_after_the_results(tmp_path):
+    """Without --summary, stdout holds only the per-slice JSON lines and the summary is on stderr."""
+    raw = random_compiled(random.Random(8), 2, 1)
+    (tmp_path / "m.json").write_text(json.dumps(raw))
+    trace = write_trace(tmp_path / "t.jsonl", [{"t": float(i), "obs": {"o0": 1.0}} for i in range(5)])
+    proc = qbfd("replay", "--model", str(tmp_path / "m.json"), "--trace", str(trace))
+    assert proc.returncode == 0, proc.stderr
+    assert len([json.loads(line) for line in proc.stdout.splitlines()]) == 5
+    assert "replay: summary of" in proc.stderr and "  trace: 5 lines, 5 slices (0 warm-up, 5 diagnosed)" in proc.stderr
+
+
+@pytest.mark.parametrize("content", ["", "\n\n  \n"])
+def test_empty_trace_is_no_data(tmp_path, content):
+    """A trace without a line says so and exits 1 (no data), without a traceback."""
+    trace = tmp_path / "empty.jsonl"
+    trace.write_text(content)
+    proc = qbfd("replay", "--model", "generic", "--trace", str(trace))
+    assert proc.returncode == 1
+    assert f"replay: {trace}: no trace lines, nothing replayed" in proc.stderr
+    assert proc.stdout == "" and "Traceback" not in proc.stderr
+
+
+def test_agent_metrics_outside_the_model_are_read_for_derived_observations(tmp_path):
+    """A line with every metric the agent sends replays with the generic model; a name nobody sends is still refused."""
+    from qbfd.common.evidence import AGENT_METRICS
+
+    rows = [{"t": float(i), "obs": {name: 1.0 for name in sorted(AGENT_METRICS)}} for i in range(40)]
+    trace = write_trace(tmp_path / "agent.jsonl", rows)
+    proc = qbfd("replay", "--model", "generic", "--trace", str(trace), "--warmup", "10")
+    assert proc.returncode == 0, proc.stderr
+    assert len(proc.stdout.splitlines()) == 40
+    # the derived 'blocked' is learned from the agent's thread states, which the model does not read itself
+    assert "blocked=" in next(line for line in proc.stderr.splitlines() if "baseline learned" in line)
+    bad = write_trace(tmp_path / "bad.jsonl", [{"t": 0.0, "obs": {"cpu": 1.0, "nosuch": 1.0}}])
+    proc = qbfd("replay", "--model", "generic", "--trace", str(bad))
+    assert proc.returncode == 2 and "unknown observation 'nosuch'" in proc.stderr

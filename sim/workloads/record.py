@@ -7,10 +7,10 @@ process writes every observation as one JSON line, labelled with the phase
 the program was in at the observation's source time. The programs run
 concurrently, one driver thread each, through their own schedule of phases.
 
-Trace lines (``traces/<program>.jsonl``) are replay traces
-(:mod:`qbfd.diagnoser.replay`) with more keys::
+Trace lines (``traces/<program>.jsonl``) are in the trace format
+(:mod:`qbfd.common.trace`, docs/traces.md) with the phase too::
 
-    {"t": 1765790000.12, "component": "redis", "seq": 17, "interval": 1.0,
+    {"t": 1765790000.12, "robot": "workloads", "component": "redis", "seq": 17, "interval": 1.0,
      "obs": {"cpu": 0.4, ..., "alive": 1}, "truth": "ok", "phase": "steady"}
 
 ``traces/<program>.phases.json`` has the phases with their wall-clock start
@@ -36,6 +36,7 @@ from typing import Any, Sequence
 from qbfd.common import keys
 from qbfd.common.process import child_env
 from qbfd.common.schema import decode_observation
+from qbfd.common.trace import dumps, observation_line
 from qbfd.common.transport import open_session
 from qbfd.sim.workloads.base import FAILURES, HEALTHY, HEALTHY_PHASES, LoadCounters, Program, Server, run_phase
 from qbfd.sim.workloads.base import loopback_port, wait_until
@@ -157,20 +158,12 @@ class Recorder:
         spec = timeline.label(obs.t) if timeline is not None else None
         if spec is None:
             return  # before the agent was asked for, or after the program's last phase
-        line = {
-            "t": obs.t,
-            "component": obs.component,
-            "seq": obs.seq,
-            "interval": obs.interval,
-            "obs": {**obs.metrics, "alive": 1 if obs.alive else 0},
-            "truth": spec.truth,
-            "phase": spec.phase,
-        }
+        line = observation_line(obs, spec.truth, spec.phase)
         with self._lock:
             f = self._files.get(obs.component)
             if f is None or f.closed:
                 return
-            f.write(json.dumps(line, separators=(",", ":")) + "\n")
+            f.write(dumps(line))
             f.flush()
             self.counts[obs.component] += 1
 

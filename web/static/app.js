@@ -11,7 +11,7 @@ const RANK = { OK: 0, WARN: 1, STALE: 2, ERROR: 3 };
 const SVG = "http://www.w3.org/2000/svg";
 const SPARK_W = 160;
 const SPARK_H = 28;
-const SPARK_PAD = 2; // keeps a line at 0 or 1 clear of the edge
+const SPARK_PAD = 2; // keeps a line at 0 or 1, and the latest dot, clear of the edge
 const sparkY = (p) => SPARK_PAD + (1 - p) * (SPARK_H - 2 * SPARK_PAD);
 const QUIET_MS = 5000; // no event for this long: the connection to the server is lost
 const CAUSE_COLOURS = ["#c62828", "#ef6c00", "#6a1b9a", "#1565c0", "#00838f", "#5d4037", "#ad1457"];
@@ -222,7 +222,10 @@ function makeRow(key) {
   }
   const poly = document.createElementNS(SVG, "polyline");
   poly.setAttribute("class", "series");
-  svg.append(poly);
+  const dot = document.createElementNS(SVG, "circle"); // the latest value, visible even alone
+  dot.setAttribute("r", 2);
+  dot.setAttribute("class", "latest");
+  svg.append(poly, dot);
   tr.querySelector(".spark").append(svg);
   rows.set(key, tr);
   return tr;
@@ -271,15 +274,21 @@ function drawPosterior(td, posterior) {
 
 function drawSpark(svg, points, level) {
   const poly = svg.querySelector("polyline");
+  const dot = svg.querySelector("circle");
   poly.setAttribute("class", "series level-" + level);
+  dot.setAttribute("class", "latest level-" + level);
   if (state.nowT === null || !points.length) {
     poly.setAttribute("points", "");
+    dot.setAttribute("visibility", "hidden");
     return;
   }
   const start = state.nowT - state.window;
-  poly.setAttribute("points", points.map(([t, p]) =>
-    `${(((t - start) / state.window) * SPARK_W).toFixed(1)},${sparkY(p).toFixed(1)}`).join(" "));
-  const last = points[points.length - 1][1];
+  const x = (t) => (SPARK_PAD + ((t - start) / state.window) * (SPARK_W - 2 * SPARK_PAD)).toFixed(1);
+  poly.setAttribute("points", points.map(([t, p]) => `${x(t)},${sparkY(p).toFixed(1)}`).join(" "));
+  const [lastT, last] = points[points.length - 1];
+  dot.setAttribute("cx", x(lastT));
+  dot.setAttribute("cy", sparkY(last).toFixed(1));
+  dot.setAttribute("visibility", "visible");
   svg.setAttribute("aria-label", `p_failure over the last ${Math.round(state.window / 60)} min, now ${fmt(last)}`);
 }
 
