@@ -27,6 +27,20 @@ def qbfd(*args: str, stdin: str | None = None) -> subprocess.CompletedProcess:
     )
 
 
+#: A model of one observation and one root cause: a pump whose rate drops to zero is stuck.
+PUMP = """
+[model]
+name = "pump"
+[observations.rate]
+levels = ["zero", "normal"]
+edges = [1.0]
+[root_causes.stuck]
+occurrence = 0.01
+mttr = 20.0
+effects = { rate = "zero" }
+"""
+
+
 def write_trace(path: Path, rows: list[dict]) -> Path:
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     return path
@@ -106,19 +120,7 @@ def test_bad_trace_line_stops_with_its_line_number(tmp_path, bad_line, message):
 def test_model_file_and_its_compiled_json_replay_identically(tmp_path):
     """A TOML model and the JSON `qbfd model compile` prints from it give the same replay."""
     model = tmp_path / "m.toml"
-    model.write_text(
-        """
-[model]
-name = "pump"
-[observations.rate]
-levels = ["zero", "normal"]
-edges = [1.0]
-[root_causes.stuck]
-occurrence = 0.01
-mttr = 20.0
-effects = { rate = "zero" }
-"""
-    )
+    model.write_text(PUMP)
     compiled = qbfd("model", "compile", str(model))
     assert compiled.returncode == 0, compiled.stderr
     (tmp_path / "m.json").write_text(compiled.stdout)
@@ -208,19 +210,7 @@ def test_components_named_per_line_get_a_filter_each(tmp_path):
 def test_summary_counts_lines_slices_shares_and_correctness(tmp_path):
     """The summary's numbers, per component and in all, are those of the results printed (counted here again)."""
     model = tmp_path / "m.toml"
-    model.write_text(
-        """
-[model]
-name = "pump"
-[observations.rate]
-levels = ["zero", "normal"]
-edges = [1.0]
-[root_causes.stuck]
-occurrence = 0.01
-mttr = 20.0
-effects = { rate = "zero" }
-"""
-    )
+    model.write_text(PUMP)
     rows = []
     for i in range(30):  # pump a: 20 s working, 10 s stuck; pump b works throughout; two lines a second
         for half in (0.0, 0.5):
