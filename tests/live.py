@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -80,3 +81,29 @@ def stop_group(proc: subprocess.Popen, grace: float = 5.0) -> None:
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+def debian_tool(binary: str, package: str) -> str:
+    """The path of ``binary``; Debian's ``package`` is installed with apt-get first when it is not on PATH.
+
+    The set-up installs what a test of a real third-party program needs, so
+    that it runs from a clean clone. Raises AssertionError (a failure, not a
+    skip) when it cannot be had: a missing program must not let its test
+    pass unseen.
+    """
+    found = shutil.which(binary)
+    if found:
+        return found
+    assert shutil.which("apt-get") and os.geteuid() == 0, (
+        f"this test needs Debian's {package}: run as root on Debian (apt-get install {package})"
+    )
+    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+    lock = ["-o", "DPkg::Lock::Timeout=600"]  # other set-ups may be installing at the same time
+    subprocess.run(["apt-get", *lock, "update", "-q"], env=env, check=True, capture_output=True, timeout=900)
+    subprocess.run(
+        ["apt-get", *lock, "install", "-y", "-q", "--no-install-recommends", package],
+        env=env, check=True, capture_output=True, timeout=1800,
+    )
+    found = shutil.which(binary)
+    assert found, f"apt-get installed {package}, yet {binary} is not on PATH"
+    return found

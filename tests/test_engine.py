@@ -270,3 +270,32 @@ def test_a_component_that_never_runs_during_warm_up_is_reported_not_warming_fore
     t += 1.0
     est = engine.observe(obs(7, t, **NORMAL), t)  # it starts: back to warming up
     assert est.level == "WARN" and "warming up" in est.message
+
+
+def test_a_component_gone_stale_is_forgotten_and_comes_back_warming_up():
+    """No evidence for forget_after s (and STALE): dropped with its robot, counters kept; back later, it warms up anew."""
+    engine = DiagnosisEngine(load_config(overrides={"warmup": 10.0, "stale_after": 5.0, "forget_after": 20.0}))
+    t, seq = warmed(engine)
+    camera_last, _ = warmed(engine, 990.0, 10, component="camera", robot="r2")
+    camera_last -= 1.0  # its last observation
+    engine.observe(obs(seq + 3, t, **NORMAL), t)  # three observations lost
+    engine.observe(obs(0, 500.0, **NORMAL), t)  # out of order (older source time)
+    last = t
+    assert engine.forget(camera_last + 20.0) == []  # 20 s without evidence is the limit, not yet past it
+    assert [(c.robot, c.name) for c in engine.forget(last + 20.0)] == [("r2", "camera")]
+    assert engine.robots() == ["r1"]
+    assert [(c.robot, c.name) for c in engine.forget(last + 20.5)] == [("r1", "planner")]
+    assert engine.components == {} and engine.robots() == []
+    totals = engine.counter_totals()
+    assert totals.seq_gaps == 3 and totals.out_of_order == 1 and totals.observations == 2 * 11 + 2
+    back = engine.observe(obs(0, last + 30.0, **NORMAL), last + 30.0)
+    assert back.level == "WARN" and "warming up" in back.message
+    assert engine.counter_totals().observations == totals.observations + 1
+
+
+def test_forget_after_zero_keeps_components_for_ever():
+    """forget_after = 0: a component stays (STALE) however long it is silent."""
+    engine = DiagnosisEngine(load_config(overrides={"warmup": 10.0, "stale_after": 5.0, "forget_after": 0.0}))
+    t, _ = warmed(engine)
+    assert engine.forget(t + 1e7) == [] and list(engine.components) == [("r1", "planner")]
+    assert engine.tick(t + 1e7)[0].level == "STALE"
