@@ -20,7 +20,7 @@ import urllib.request
 
 import pytest
 import yaml
-from prometheus_client import generate_latest
+from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
 from qbfd.common import keys
@@ -139,14 +139,14 @@ def test_diagnoser_exposition_matches_what_it_publishes_and_forgets_with_the_eng
     config = load_config(overrides={"warmup": 0.0, "warmup_min_samples": 3, "stale_after": 5.0, "forget_after": 30.0})
     with router() as endpoint, client(endpoint) as session:
         service = DiagnoserService(session, config, clock=lambda: clock[0])
-        server = MetricsServer(listen_address("127.0.0.1:1"))  # its registry only: never started
-        register(service, server.registry)
+        registry = CollectorRegistry()
+        register(service, registry)
 
         def feed(robot, component, seq, metrics=NORMAL, t=None):
             obs = _observation(robot, component, seq, metrics, t)
             service._handle("obs", keys.obs_key(robot, component), encode(obs), clock[0])
 
-        empty = scrape(server.registry)
+        empty = scrape(registry)
         assert series(empty, "qbfd_component_p_failure") == {} and series(empty, "qbfd_fleet_p_failure") == {}
         seq = {("r1", "a"): 0, ("r1", "b"): 0, ("r2", "c"): 0}
         for step in range(12):
@@ -160,7 +160,7 @@ def test_diagnoser_exposition_matches_what_it_publishes_and_forgets_with_the_eng
         service._handle("obs", "qbfd/r1/a/b/obs", b"", clock[0])  # not a key of ours
         feed("r1", "b", 0, t=1.0)  # older than what was seen (not a restart: its time is older too)
         service._emit_states(clock[0])
-        samples = scrape(server.registry)
+        samples = scrape(registry)
 
         for (robot, comp) in seq:
             est = decode_estimate(service._latest[keys.estimate_key(robot, comp)])  # what `zenoh get` answers
@@ -200,7 +200,7 @@ def test_diagnoser_exposition_matches_what_it_publishes_and_forgets_with_the_eng
             service._forget(clock[0])
             service.engine.tick(clock[0])
         service._emit_states(clock[0])
-        after = scrape(server.registry)
+        after = scrape(registry)
         assert {dict(k)["robot"] for k in series(after, "qbfd_component_p_failure")} == {"r2"}
         assert series(after, "qbfd_component_level", robot="r1") == {}
         assert set(series(after, "qbfd_robot_p_failure")) == {(("robot", "r2"),)}
@@ -214,11 +214,11 @@ def test_diagnoser_exposition_matches_what_it_publishes_and_forgets_with_the_eng
 
 async def test_loop_lag_probe_measures_a_blocked_loop():
     """A loop blocked for 0.3 s shows as one lag observation of at least 0.25 s; an idle loop's are small."""
-    server = MetricsServer(listen_address("127.0.0.1:1"))
-    probe = LoopLagProbe(server.registry, period=0.02)
+    registry = CollectorRegistry()
+    probe = LoopLagProbe(registry, period=0.02)
     task = asyncio.create_task(probe.run())
-    count = lambda: server.registry.get_sample_value("qbfd_event_loop_lag_seconds_count") or 0.0  # noqa: E731
-    fast = lambda: server.registry.get_sample_value("qbfd_event_loop_lag_seconds_bucket", {"le": "0.1"}) or 0.0  # noqa: E731
+    count = lambda: registry.get_sample_value("qbfd_event_loop_lag_seconds_count") or 0.0  # noqa: E731
+    fast = lambda: registry.get_sample_value("qbfd_event_loop_lag_seconds_bucket", {"le": "0.1"}) or 0.0  # noqa: E731
     try:
         deadline = time.monotonic() + 10
         while count() < 5 and time.monotonic() < deadline:
@@ -228,7 +228,7 @@ async def test_loop_lag_probe_measures_a_blocked_loop():
         before = count()
         while count() <= before and time.monotonic() < deadline:
             await asyncio.sleep(0.01)
-        slow = server.registry.get_sample_value("qbfd_event_loop_lag_seconds_bucket", {"le": "0.25"})
+        slow = registry.get_sample_value("qbfd_event_loop_lag_seconds_bucket", {"le": "0.25"})
         assert count() - slow >= 1  # one observation above 0.25 s
     finally:
         task.cancel()
@@ -249,15 +249,15 @@ def test_agent_exposition_counts_samples_publish_failures_and_interval():
         with router() as endpoint, client(endpoint) as session:
             config = load_agent_config(robot="r1", watch=[("c", f"pid:{watched.pid}")], min_interval=0.5, max_interval=4.0)
             agent = Agent(config, session, monotonic=lambda: clock[0])
-            server = MetricsServer(listen_address("127.0.0.1:1"))
-            server.registry.register(AgentCollector.of(agent))
+            registry = CollectorRegistry()
+            registry.register(AgentCollector.of(agent))
             try:
                 agent.start()
                 agent.prime()
                 for _ in range(3):
                     clock[0] += 0.5
                     agent.sample(agent.components[0], clock[0])
-                samples = scrape(server.registry)
+                samples = scrape(registry)
                 ids = (("component", "c"), ("robot", "r1"))
                 assert samples[("qbfd_agent_samples_total", ids)] == 3
                 assert samples[("qbfd_agent_publish_failures_total", ids)] == 0
@@ -268,7 +268,7 @@ def test_agent_exposition_counts_samples_publish_failures_and_interval():
                 session.close()  # the put of the next observation raises: counted, seq moves on
                 clock[0] += 0.5
                 agent.sample(agent.components[0], clock[0])
-                samples = scrape(server.registry)
+                samples = scrape(registry)
                 assert samples[("qbfd_agent_publish_failures_total", ids)] == 1
                 assert samples[("qbfd_agent_samples_total", ids)] == 4
                 assert samples[("qbfd_agent_sampling_errors_total", ids)] == 0
