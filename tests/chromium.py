@@ -130,3 +130,35 @@ class Browser:
         data = self.send("Page.captureScreenshot", format="png")["data"]
         path.write_bytes(base64.b64decode(data))
         return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tests.chromium URL OUT.png``: a screenshot of a live page once ``--when`` holds in it.
+
+    ``chromium --headless --screenshot`` shoots at the load event, before an
+    event stream has delivered anything, and ``--virtual-time-budget`` never
+    runs out while the stream is open; this waits for the page's own state
+    instead, then takes the same capture over DevTools.
+    """
+    import argparse
+    import tempfile
+
+    parser = argparse.ArgumentParser(prog="python -m tests.chromium", description=main.__doc__.split("\n")[0])
+    parser.add_argument("url")
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--when", default="document.querySelectorAll('tr.component').length > 0",
+                        help="JavaScript expression to wait for (default: the page shows a component)")
+    parser.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for --when (default 300)")
+    parser.add_argument("--size", default="1400x900", help="window size WIDTHxHEIGHT (default 1400x900)")
+    args = parser.parse_args(argv)
+    width, height = (int(x) for x in args.size.split("x"))
+    with tempfile.TemporaryDirectory() as profile, Browser(chromium_binary(), Path(profile), width, height) as page:
+        page.navigate(args.url)
+        wait_for(lambda: page.evaluate(args.when), args.timeout, args.when, interval=0.5)
+        page.screenshot(args.out)
+    print(f"{args.out}: {args.url} at {width}x{height}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

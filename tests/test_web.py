@@ -231,3 +231,19 @@ def test_web_is_a_floor_of_its_own_above_common_only():
     found = [(p.name, name) for p in (ROOT / "web").rglob("*.py") for _, name in _imports(p) if name.startswith("qbfd.")]
     assert any(name.startswith("qbfd.common") for _, name in found)
     assert [(f, name) for f, name in found if name.startswith(above) and f != "__main__.py"] == []
+
+
+def test_sigterm_with_a_page_connected_ends_the_stream_and_exits_0_quietly():
+    """Stopped while a page holds an event stream: the stream ends, exit 0, nothing logged as an error."""
+    port = free_tcp_port()
+    with router() as endpoint, qbfd_process("web", "--listen", f"127.0.0.1:{port}", "--connect", endpoint,
+                                            capture=True) as web:
+        wait_for(lambda: _state(port), 20, "qbfd web answering")
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/events", timeout=10) as stream:
+            assert stream.readline() == b"retry: 2000\n"
+            web.terminate()  # SIGTERM to the process, as systemd stops it
+            assert web.wait(15) == 0
+            rest = stream.read()  # the server closed it: read() returns instead of blocking
+        assert b"event: snapshot" in rest
+        output = web.stdout.read()
+    assert "Traceback" not in output and " ERROR " not in output, output

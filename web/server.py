@@ -114,6 +114,7 @@ class WebServer:
         self._declared: list[Any] = []
         self._tasks: list[asyncio.Task] = []
         self._stopping = False
+        self._handlers: set[asyncio.Task] = set()  # requests being served, finished before run() returns
 
     # --------------------------------------------------------- zenoh side
     def intake(self, key: str, payload: bytes, arrived: float | None = None) -> None:
@@ -217,6 +218,9 @@ class WebServer:
             self.pages.discard(page)
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        assert task is not None
+        self._handlers.add(task)
         try:
             try:
                 head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), REQUEST_TIMEOUT)
@@ -246,6 +250,7 @@ class WebServer:
             log.exception("while serving a request")
         finally:
             writer.close()
+            self._handlers.discard(task)
 
     # ---------------------------------------------------------- lifecycle
     async def listen(self, host: str, port: int) -> tuple[str, int]:
@@ -270,6 +275,9 @@ class WebServer:
             self._stopping = True
             if self._server is not None:
                 self._server.close()
-                for page in list(self.pages):
-                    page.dropped = True
-                    page.ready.set()
+            for page in list(self.pages):
+                page.dropped = True
+                page.ready.set()
+            if self._handlers:
+                # let every stream end by itself (a cancelled one is logged by asyncio as an error)
+                await asyncio.wait(list(self._handlers), timeout=WRITE_TIMEOUT)
