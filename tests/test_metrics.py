@@ -9,8 +9,8 @@ against the real Prometheus server and a live stack.
 
 from __future__ import annotations
 
-import asyncio
 import argparse
+import asyncio
 import json
 import socket
 import subprocess
@@ -26,11 +26,12 @@ from prometheus_client.parser import text_string_to_metric_families
 from qbfd.common import keys
 from qbfd.common.metrics import MetricsServer, listen_address
 from qbfd.common.schema import Observation, decode_estimate, decode_fleet_state, decode_robot_state, encode
+from qbfd.common.transport import free_tcp_port
 from qbfd.diagnoser.config import load_config
 from qbfd.diagnoser.metrics import LEVELS, LoopLagProbe, register
 from qbfd.diagnoser.recombination import LEVEL_RANK
 from qbfd.diagnoser.service import DiagnoserService
-from tests.live import ROOT, client, router, wait_for
+from tests.live import ROOT, client, qbfd_process, router, wait_for
 from tests.prometheus import (
     DASHBOARD,
     DEPLOY,
@@ -277,6 +278,31 @@ def test_agent_exposition_counts_samples_publish_failures_and_interval():
     finally:
         watched.kill()
         watched.wait()
+
+
+def test_agent_process_serves_its_metrics_with_a_supervised_child():
+    """qbfd agent --exec ... --metrics: the child runs, and the endpoint counts its samples as they are taken."""
+    address = f"127.0.0.1:{free_tcp_port()}"
+    url = f"http://{address}/metrics"
+
+    def samples():
+        try:
+            text = urllib.request.urlopen(url, timeout=2).read().decode()
+        except OSError:
+            return None
+        for family in text_string_to_metric_families(text):
+            for s in family.samples:
+                if s.name == "qbfd_agent_samples_total" and s.labels == {"robot": "r1", "component": "sleeper"}:
+                    return s.value
+        return None
+
+    with router() as endpoint, qbfd_process(
+        "agent", "--robot", "r1", "--connect", endpoint, "--min-interval", "0.2", "--max-interval", "0.2",
+        "--exec", "sleeper=sleep 60", "--metrics", address,
+    ) as proc:
+        first = wait_for(lambda: (n := samples()) is not None and n >= 1 and n, 20, "a first sample counted")
+        wait_for(lambda: (n := samples()) is not None and n >= first + 3, 20, "three more samples counted")
+        assert proc.poll() is None
 
 
 # ------------------------------------------------------ Prometheus: promtool
