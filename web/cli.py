@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import errno
-import logging
 import signal
 import socket
 import time
@@ -21,8 +20,6 @@ from qbfd.common.errors import ConfigError
 from qbfd.common.metrics import ListenAddress, listen_address
 from qbfd.web.board import Board
 from qbfd.web.server import WebServer
-
-log = logging.getLogger("qbfd.web")
 
 DEFAULT_LISTEN = "127.0.0.1:8080"
 
