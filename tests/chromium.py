@@ -11,7 +11,6 @@ import base64
 import itertools
 import json
 import os
-import shutil
 import signal
 import subprocess
 import urllib.request
@@ -21,31 +20,12 @@ from typing import Any
 
 from websockets.sync.client import connect
 
-from tests.live import wait_for
-
-APT_PACKAGES = ("chromium",)
+from tests.live import debian_tool, wait_for
 
 
 def chromium_binary() -> str:
-    """The path of ``chromium``; installed with apt-get first when it is not on PATH.
-
-    Raises AssertionError (a failure, not a skip) when it cannot be had: a
-    missing browser must not let the page's test pass unseen.
-    """
-    found = shutil.which("chromium")
-    if found:
-        return found
-    assert shutil.which("apt-get") and os.geteuid() == 0, (
-        "the web page test needs Debian's chromium: run as root on Debian (apt-get install chromium)"
-    )
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    lock = ["-o", "DPkg::Lock::Timeout=600"]  # other set-ups may be installing at the same time
-    subprocess.run(["apt-get", *lock, "update", "-q"], env=env, check=True, capture_output=True, timeout=900)
-    subprocess.run(["apt-get", *lock, "install", "-y", "-q", *APT_PACKAGES], env=env, check=True,
-                   capture_output=True, timeout=1800)
-    found = shutil.which("chromium")
-    assert found, "apt-get installed chromium, yet it is not on PATH"
-    return found
+    """The path of ``chromium``, Debian's package installed by the set-up first when it is missing."""
+    return debian_tool("chromium", "chromium")
 
 
 class Browser:
