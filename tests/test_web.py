@@ -198,7 +198,8 @@ def _state(port: int) -> dict | None:
 
 
 def test_a_live_web_server_takes_the_past_from_history_and_tells_when_the_diagnoser_is_gone():
-    """Started after the diagnoser, the page's series reach back before its start (?history); a stopped diagnoser reads gone."""
+    """Started after the diagnoser, the series reach back before its start (?history); a stopped diagnoser reads gone,
+    and one that comes back alive, with its history asked again."""
     with router() as endpoint, qbfd_process(
         "diagnoser", "--connect", endpoint, "--warmup", "2", "--stale-after", "2", "--log-level", "WARNING"
     ) as diagnoser, client(endpoint) as session:
@@ -214,9 +215,14 @@ def test_a_live_web_server_takes_the_past_from_history_and_tells_when_the_diagno
             # live estimates keep extending the same series
             pump([agent], lambda: max(t for t, _ in _state(port)["components"]["r1/a"]["points"]) > time.time() - 1,
                  10, "a live point")
+            assert state["server"]["history_loads"] == 1
             stop_group(diagnoser)
             gone = wait_for(lambda: (s := _state(port)["diagnoser"])["state"] == "gone" and s, 15, "diagnoser gone")
             assert gone["message"].startswith("diagnoser gone: no update for ")
+            # back again: alive, and the history is asked once more to fill what was missed
+            with qbfd_process("diagnoser", "--connect", endpoint, "--warmup", "2", "--log-level", "WARNING"):
+                pump([agent], lambda: (s := _state(port))["diagnoser"]["state"] == "alive"
+                     and s["server"]["history_loads"] == 2, 20, "diagnoser back, history asked again")
 
 
 def _history(session) -> list[Estimate]:

@@ -109,6 +109,7 @@ class WebServer:
         self.files = static_files()
         self.pages: set[_Page] = set()
         self.intake_dropped = 0
+        self.history_loads = 0  # answered ?history queries: at start, and after each return of the diagnoser
         self._intake: deque[tuple[float, str, bytes]] = deque(maxlen=INTAKE_LIMIT)
         self._server: asyncio.AbstractServer | None = None
         self._declared: list[Any] = []
@@ -152,6 +153,7 @@ class WebServer:
         for _, msg in replies:
             if not isinstance(msg, Estimate):
                 self.board.apply(msg, arrived)  # a reply is as fresh as a sample
+        self.history_loads += 1
         log.info("history: %d past estimates of %d components", len(past), len({(e.robot, e.component) for e in past}))
         self.board.take_changes()  # every page gets all of it in the snapshot below
         self._broadcast_snapshots()
@@ -237,7 +239,9 @@ class WebServer:
                 else:
                     await self._stream(writer)
             elif path == "/api/state":
-                body = json.dumps(self.board.snapshot(self.clock())).encode()
+                server = {"pages": len(self.pages), "intake_dropped": self.intake_dropped,
+                          "history_loads": self.history_loads}
+                body = json.dumps({**self.board.snapshot(self.clock()), "server": server}).encode()
                 await self._respond(writer, 200, body, "application/json")
             elif path in self.files:
                 body, ctype = self.files[path]
