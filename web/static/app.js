@@ -109,8 +109,8 @@ function applyStatus(st) {
 
 // ------------------------------------------------------------ render
 function renderAll() {
-  for (const robot of Object.keys(state.robots)) renderRobot(robot);
-  for (const c of Object.values(state.components)) renderRobot(c.view.robot);
+  const robots = new Set([...Object.keys(state.robots), ...Object.values(state.components).map((c) => c.view.robot)]);
+  for (const robot of robots) renderRobot(robot);
   for (const [robot, sec] of sections) {
     if (!(robot in state.robots) && !Object.values(state.components).some((c) => c.view.robot === robot)) {
       sec.remove();
