@@ -24,6 +24,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
 from qbfd.common import keys
+from qbfd.common.client import query
 from qbfd.common.metrics import MetricsServer, listen_address
 from qbfd.common.schema import Observation, decode_estimate, decode_fleet_state, decode_robot_state, encode
 from qbfd.common.transport import free_tcp_port
@@ -41,7 +42,7 @@ from tests.prometheus import (
     metric_names,
     run_promtool,
 )
-from tests.test_diagnoser_live import DEADLOCK, NORMAL
+from tests.test_diagnoser_live import DEADLOCK, NORMAL, FakeAgent, pump
 
 GRAFANA = DEPLOY / "grafana"
 
@@ -211,6 +212,43 @@ def test_diagnoser_exposition_matches_what_it_publishes_and_forgets_with_the_eng
         assert after[("qbfd_observation_seq_gaps_total", ())] == 4
         assert after[("qbfd_observations_applied_total", ())] == (12 - 2) * 3 + 1 + 31
         assert after[("qbfd_observations_received_total", ())] == received + 31
+
+
+def test_live_diagnoser_drops_the_series_of_a_robot_that_went_away(tmp_path):
+    """A real diagnoser process: a robot whose agent leaves reads STALE, then its components' and its own series
+    leave /metrics and `zenoh get`, while the robot that stays keeps its series."""
+    config = tmp_path / "diagnoser.toml"
+    config.write_text("[diagnoser]\nwarmup = 1.0\nwarmup_min_samples = 3\nstale_after = 1.5\nforget_after = 3.0\n")
+    address = f"127.0.0.1:{free_tcp_port()}"
+    url = f"http://{address}/metrics"
+
+    def exposed():
+        try:
+            text = urllib.request.urlopen(url, timeout=2).read().decode()
+        except OSError:
+            return {}
+        return {(s.name, tuple(sorted(s.labels.items()))): s.value
+                for family in text_string_to_metric_families(text) for s in family.samples}
+
+    def robots(name):
+        return {dict(k)["robot"] for (n, k) in exposed() if n == name}
+
+    with router() as endpoint, qbfd_process(
+        "diagnoser", "--connect", endpoint, "--config", str(config), "--log-level", "WARNING", "--metrics", address,
+    ) as proc, client(endpoint) as session:
+        stays, leaves = FakeAgent(session, "r1", ["a"]), FakeAgent(session, "r2", ["b", "c"])
+        pump([stays, leaves], lambda: robots("qbfd_component_p_failure") == {"r1", "r2"}
+             and robots("qbfd_robot_p_failure") == {"r1", "r2"}, 20, "both robots exposed")
+        leaves.token.undeclare()  # its agent is gone: no more observations either
+        pump([stays], lambda: exposed().get(("qbfd_component_stale", (("component", "b"), ("robot", "r2")))) == 1.0,
+             10, "r2/b exposed as stale")
+        pump([stays], lambda: robots("qbfd_component_p_failure") == {"r1"}, 15, "r2's components forgotten")
+        samples = wait_for(lambda: (e := exposed()) and robots("qbfd_robot_p_failure") == {"r1"} and e,
+                           5, "r2's robot state gone")
+        assert {dict(k)["robot"] for (n, k) in samples if n.startswith(("qbfd_component_", "qbfd_robot_"))} == {"r1"}
+        assert samples[("qbfd_components", ())] == 1
+        assert [k for k, _ in query(session, "qbfd/r2/**")] == []
+        assert proc.poll() is None
 
 
 async def test_loop_lag_probe_measures_a_blocked_loop():
