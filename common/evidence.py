@@ -22,7 +22,8 @@ given, a listening socket, or connections it serves). For such a component:
   component does; for a server, any voluntary context switch (a thread
   that waited for the next request, a disk read, a lock, and got it: a
   spinning or blocked server makes none, while it may still write error
-  replies or its log may be another process's too);
+  replies or its log may be another process's too), or writing a megabyte
+  a second or more (a job that never blocks but delivers);
 - while there is no demand, a reading at one of the model's *quiet* levels
   (``[demand.quiet]``: no messages, no console lines, few voluntary
   switches, little CPU) is left out of the evidence: silence without demand
@@ -34,9 +35,10 @@ is left as it is: its silence is evidence, as before.
 
 Other derived observations: ``spin`` (1 when the process kept at least a
 quarter of a core busy through the interval without a single voluntary
-context switch: it computed without ever waiting for anything, which a
-server taking work never does for long, and an endless loop always does;
-absent when either is not measured), ``blocked`` (share of threads that
+context switch and wrote less than a megabyte a second: it computed
+without ever waiting for anything or delivering much, which a server
+taking work never does for long, and an endless loop always does; absent
+when either is not measured), ``blocked`` (share of threads that
 wait on a lock, a timer or the disk, or are stopped: no thread free to
 take work) and
 ``growth`` (the steepest steady growth of private memory (relative to the
@@ -120,13 +122,22 @@ GROWING_METRICS = {"memory_private": 4.0 * 2**20, "threads": 1.0, "fds": 1.0}
 #: Derived observations: name -> what it means (for ``qbfd model check`` and docs).
 DERIVED = {
     "stall": "1 when demand waits or arrives without any progress, 0 when it is met; absent without demand",
-    "spin": "1 when a quarter of a core or more was busy without a single voluntary context switch, else 0",
+    "spin": "1 when a quarter of a core or more was busy without a single voluntary context switch or 1 MiB/s written, else 0",
     "blocked": "share of threads waiting on a lock, a timer or the disk, or stopped",
     "growth": "steepest steady relative growth of private memory (else RSS), threads or fds, per minute, over the trend window",
 }
 
+#: A trend window is cut into this many parts by time, each of which must
+#: grow: more parts tell a leak from a one-off step as well (a step lifts
+#: one part, or two), and let the growth end sooner after the leak does (the
+#: last part must be flat, a quarter of the window)
+TREND_PARTS = 4
 #: cpu (% of one core) at or above which a process with no voluntary switch spins
 SPIN_CPU = 25.0
+#: bytes written per second at or above which a busy process is doing work, not
+#: spinning: a database loading rows writes tens of MB/s without ever blocking,
+#: a runaway script that answers "busy" to every client a few kB/s
+WORK_WRITE_RATE = float(2**20)
 # below this a rate is zero: one event in a 5 s interval is 0.2/s, so this is
 # only rounding, never a real event
 _ZERO = 1e-9
@@ -163,12 +174,12 @@ class _Trend:
 
     Steadily: at least 3/4 of the steps between samples did not go down (a
     leak only ever grows; a working set that breathes goes up and down), and
-    the least-squares slopes of all three thirds of the window (by time) are
-    positive; the smallest counts. A one-off job that grew the level once
-    lifts one third, or two: the others stay flat. Enough: that smallest
+    the least-squares slopes of all :data:`TREND_PARTS` parts of the window
+    (by time) are positive; the smallest counts. A one-off job that grew the
+    level once lifts one part, or two: the others stay flat. Enough: that smallest
     slope is at least ``floor`` per minute in absolute terms (a cache filling
     up by a megabyte a minute is no leak worth an alarm, whatever its share).
-    Needs two thirds of the window and two samples in every third.
+    Needs two thirds of the window and two samples in every part.
     """
 
     __slots__ = ("window", "floor", "points")
@@ -194,12 +205,12 @@ class _Trend:
         steps = [b[1] - a[1] for a, b in zip(listed, listed[1:])]
         if sum(1 for s in steps if s >= 0) < 0.75 * len(steps):
             return 0.0
-        thirds: tuple[list[tuple[float, float, float]], ...] = ([], [], [])
+        parts: tuple[list[tuple[float, float, float]], ...] = tuple([] for _ in range(TREND_PARTS))
         for point in listed:
-            thirds[min(2, int(3 * (point[0] - start) / span))].append(point)
-        if any(len(part) < 2 for part in thirds):
+            parts[min(TREND_PARTS - 1, int(TREND_PARTS * (point[0] - start) / span))].append(point)
+        if any(len(part) < 2 for part in parts):
             return None
-        slope = min(_slope(part) for part in thirds)
+        slope = min(_slope(part) for part in parts)
         mean_scale = sum(p[2] for p in listed) / len(listed)
         if slope < self.floor or slope <= 0 or mean_scale <= 0:
             return 0.0
@@ -222,7 +233,9 @@ def _progress(evidence: Mapping[str, float]) -> list[float]:
     if "msg_rate" in evidence:
         return [evidence[m] for m in OUTPUT_METRICS if m in evidence]
     if "ctx_voluntary_rate" in evidence:
-        return [evidence["ctx_voluntary_rate"]]
+        # a job that never blocks but writes its results is working too
+        written = evidence.get("write_bytes_rate", 0.0)
+        return [evidence["ctx_voluntary_rate"], written if written >= WORK_WRITE_RATE else 0.0]
     measured = [evidence[m] for m in OUTPUT_METRICS if m in evidence]
     return measured or [evidence[m] for m in IO_METRICS if m in evidence]
 
@@ -277,7 +290,11 @@ class EvidenceDeriver:
             if measured:
                 out["stall"] = 0.0 if any(v > _ZERO for v in measured) else 1.0
         if self.derive_spin and "cpu" in evidence and "ctx_voluntary_rate" in evidence:
-            spinning = evidence["cpu"] >= SPIN_CPU and evidence["ctx_voluntary_rate"] <= _ZERO
+            spinning = (
+                evidence["cpu"] >= SPIN_CPU
+                and evidence["ctx_voluntary_rate"] <= _ZERO
+                and evidence.get("write_bytes_rate", 0.0) < WORK_WRITE_RATE
+            )
             out["spin"] = 1.0 if spinning else 0.0
         if self.derive_blocked and "threads_lock_wait" in evidence:
             out["blocked"] = min(1.0, sum(evidence.get(m, 0.0) for m in BLOCKED_STATES))

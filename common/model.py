@@ -86,7 +86,7 @@ class ObservationSpec(_Strict):
     #: single reading can be impossible under every state.
     noise: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.05
     #: Share of a learned failure-free row moved to the levels above the
-    #: highest one the warm-up saw: a healthy component gets busier than its
+    #: highest one the warm-up saw (in at least 5 % of its samples): a healthy component gets busier than its
     #: warm-up (a burst, a large job), so one reading up there must be no
     #: proof of a failure. It is taken from the levels the warm-up saw, in
     #: proportion (at most half of their share). A component that idled
@@ -350,9 +350,11 @@ def load_model(path: str | Path) -> ModelSpec:
 
 def builtin_model_path(name: str = "generic") -> Path:
     """Path of a model shipped with qbfd (``common/models/NAME.toml``)."""
-    path = Path(str(resources.files("qbfd.common") / "models" / f"{name}.toml"))
+    folder = Path(str(resources.files("qbfd.common") / "models"))
+    path = folder / f"{name}.toml"
     if not path.exists():
-        raise ModelError(name, [f"no built-in model named {name!r}"])
+        builtin = ", ".join(sorted(p.stem for p in folder.glob("*.toml")))
+        raise ModelError(name, [f"no built-in model named {name!r} (built-in: {builtin}; or a .toml or .json file)"])
     return path
 
 
@@ -476,6 +478,10 @@ def _edges(name: str, o: ObservationSpec, baseline: Baseline | None) -> tuple[np
     return edges, ""
 
 
+#: Share of the warm-up samples a level needs to count as seen, for ``learned_above``.
+LEARNED_SEEN = 0.05
+
+
 def _learned_row(name: str, o: ObservationSpec, edges: np.ndarray, baseline: Baseline | None) -> np.ndarray | None:
     values = baseline.samples.get(name) if baseline is not None else None
     if not values:
@@ -488,7 +494,9 @@ def _learned_row(name: str, o: ObservationSpec, edges: np.ndarray, baseline: Bas
     # on 'zero', more than a deadlock's (1 - ε), so idling never drifts into
     # deadlock; extra (e.g. add-one) smoothing would tip that balance.
     row = (1.0 - o.noise) * counts / counts.sum() + o.noise / k
-    highest = int(np.flatnonzero(counts)[-1])
+    # the highest level the warm-up really dwelt in: a stray sample or two
+    # (a start-up burst) does not show what the component does when busy
+    highest = int(np.flatnonzero(counts >= LEARNED_SEEN * counts.sum())[-1])
     if o.learned_above > 0 and highest < k - 1:
         donors = slice(0, highest + 1)
         moved = min(o.learned_above, row[donors].sum() / 2)

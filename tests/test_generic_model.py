@@ -108,6 +108,9 @@ def test_spin_is_a_busy_core_without_a_single_voluntary_switch():
     assert d.derive(1, {"cpu": 25.0, "ctx_voluntary_rate": 0.0})["spin"] == 1.0
     assert d.derive(2, {"cpu": 97.0, "ctx_voluntary_rate": 12.0})["spin"] == 0.0  # a job that waits on its I/O
     assert d.derive(3, {"cpu": 3.0, "ctx_voluntary_rate": 0.0})["spin"] == 0.0  # idle, or blocked
+    # a database loading rows never blocks, but writes tens of MB/s; a runaway script answering "busy" a few kB/s
+    assert d.derive(5, {"cpu": 97.0, "ctx_voluntary_rate": 0.0, "write_bytes_rate": 3e7})["spin"] == 0.0
+    assert d.derive(6, {"cpu": 97.0, "ctx_voluntary_rate": 0.0, "write_bytes_rate": 2.5e4})["spin"] == 1.0
     assert "spin" not in d.derive(4, {"cpu": 97.0})
 
 

@@ -10,8 +10,8 @@ Scored per slice (the latest estimate at every ``slice`` seconds), after the
 component's warm-up (its estimate has a posterior), except in the
 :data:`SETTLE` seconds after a failure ends: the program is back, but the
 agent samples it at its own pace (an interval of up to 5 s) and the filter
-needs a reading or two to see it well again (a leak's growth, a third of
-its 45 s window), so an alarm lasting into that window is the tail of a
+needs a reading or two to see it well again (a leak's growth, a quarter
+of its 45 s window), so an alarm lasting into that window is the tail of a
 true one. How long that tail is, is reported
 (``recovery``: from a failure's end to the first OK estimate):
 
