@@ -32,7 +32,6 @@ value came from (the file or the flag), the field and the value.
 
 from __future__ import annotations
 
-import re
 import reprlib
 import shlex
 import tomllib
@@ -76,11 +75,12 @@ def _name(what: str):
 def _key_expression(topic: str) -> str:
     import zenoh  # only here: validating a key expression needs zenoh's own parser
 
+    from qbfd.common.transport import zenoh_reason
+
     try:
         zenoh.KeyExpr(topic)
     except Exception as exc:  # zenoh raises its ZError
-        # its message ends with the Rust source location, of no use here
-        reason = re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(exc))
+        reason = zenoh_reason(exc)
         raise PydanticCustomError(
             "key_expr", "{topic} is not a zenoh key expression: {reason}", {"topic": repr(topic), "reason": reason}
         ) from None
@@ -282,8 +282,18 @@ def load_config(
         origins.setdefault(("components", name), f"{flag} {name}={value}")
         return entry
 
+    given: dict[tuple[str, str], str] = {}  # (component, what the flag sets) -> that flag
     for flag, field, pairs in (("--watch", "watch", watch), ("--exec", "exec", exec_), ("--log", "log", logs)):
         for name, value in pairs:
+            sets = "process" if field in ("watch", "exec") else field
+            earlier = given.get((name, sets))
+            if earlier is not None:
+                what = "--watch or --exec" if sets == "process" else flag
+                raise ConfigError(
+                    f"{earlier} and {flag} {name}={value}: duplicate component name {name!r}; "
+                    f"give each component one {what}, and other components other names"
+                )
+            given[(name, sets)] = f"{flag} {name}={value}"
             entry = component(name, flag, value)
             entry[field] = value
             origins[("components", name, field)] = f"{flag} {name}={value}"

@@ -11,7 +11,7 @@ import logging
 import signal
 import threading
 
-from qbfd.common.transport import DEFAULT_ENDPOINT, open_session
+from qbfd.common.transport import DEFAULT_ENDPOINT, connect_endpoint, listen_endpoint, open_session
 
 log = logging.getLogger("qbfd.router")
 
@@ -22,13 +22,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         action="append",
         default=None,
+        type=listen_endpoint,
         help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})",
     )
     parser.add_argument(
         "--config", "--zenoh-config", dest="config", metavar="FILE.json5", default=None,
         help="zenoh router configuration file (e.g. deploy/zenoh/router.json5)",
     )
-    parser.add_argument("--connect", metavar="ENDPOINT", action="append", default=None, help="other routers to peer with")
+    parser.add_argument(
+        "--connect", metavar="ENDPOINT", action="append", default=None, type=connect_endpoint,
+        help="other routers to peer with",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
