@@ -30,6 +30,7 @@ __all__ = [
     "ALL_HINTS",
     "ALL_OBS",
     "ALL_STATES",
+    "DIAGNOSER_KEY",
     "FLEET_KEY",
     "NAME_PATTERN",
     "PREFIX",
@@ -60,6 +61,8 @@ ALL_HINTS = f"{PREFIX}/*/*/hint"
 ALL_STATES = f"{PREFIX}/*/state"
 #: Liveliness tokens of the agents, one per robot (a separate zenoh namespace).
 ALL_AGENTS = f"{PREFIX}/*/agent"
+#: Liveliness token of the diagnoser, present while it runs.
+DIAGNOSER_KEY = f"{PREFIX}/diagnoser"
 
 KeyKind = Literal["obs", "estimate", "hint", "state", "fleet", "agent"]
 _COMPONENT_KINDS = ("obs", "estimate", "hint")

@@ -300,6 +300,8 @@ class DiagnoserService:
             s.declare_subscriber(keys.ALL_OBS, self._on_observation),
             s.liveliness().declare_subscriber(keys.ALL_AGENTS, self._on_agent, history=True),
             s.declare_queryable(f"{keys.PREFIX}/**", self._on_query),
+            # last: whoever sees it (qbfd watch) may ask at once
+            s.liveliness().declare_token(keys.DIAGNOSER_KEY),
         ]
         log.info("diagnoser running: %s", self.config.source)
         if ready:

@@ -26,6 +26,7 @@ from qbfd.common.process import die_with_parent_from_env
 EXIT_OK = 0
 EXIT_FAILURE = 1  # the job ran and found a problem (e.g. no data)
 EXIT_USAGE = 2  # bad input: flags, files, models, traces
+EXIT_INTERRUPTED = 130  # Ctrl-C, as a shell reports SIGINT
 
 #: Every subcommand: (name, "module[:prefix_]", help), in the order of --help.
 COMMANDS = [
@@ -91,6 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logs.configure(args.log_level, args.log_format)
     try:
         return int(args.func(args) or EXIT_OK)
+    except KeyboardInterrupt:  # Ctrl-C in a command that installs no handler of its own (get, replay)
+        return EXIT_INTERRUPTED
     except BrokenPipeError:
         # the reader went away (`qbfd replay ... | head`): not an error of ours;
         # point stdout at /dev/null so the interpreter's final flush stays quiet
