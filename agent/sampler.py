@@ -168,6 +168,10 @@ class ProcessWatch:
     tcp_tables:
         The TCP tables shared by the watches of one agent (one reading
         serves every process of a network namespace sampled together).
+    selector:
+        The selector ``find`` resolves, if the process is found by one:
+        named in a warning, once each time, when nothing matches it (at the
+        first sample, or after its process went).
     """
 
     def __init__(
@@ -179,8 +183,10 @@ class ProcessWatch:
         wait_evidence: bool = True,
         machine: str | None = None,
         tcp_tables: TcpTables | None = None,
+        selector: str | None = None,
     ) -> None:
         self.component = component
+        self.selector = selector
         self._find = find
         self._procfs = procfs
         self._wait_evidence = wait_evidence
@@ -197,6 +203,9 @@ class ProcessWatch:
         self._last_sample: float | None = None
         self._said_several = False
         self._last_problem: str | None = None
+        # whether "nothing matches" was said since the last match, and whether anything ever matched
+        self._said_none = False
+        self._matched = False
         #: pid of the watched process, None while none is
         self.pid: int | None = None
 
@@ -207,7 +216,16 @@ class ProcessWatch:
                 log.warning("component %s: %s", self.component, resolution.problem)
             self._last_problem = resolution.problem
         if not resolution.matches:
+            if self.selector is not None and not self._said_none:
+                self._said_none = True
+                if resolution.problem is None:  # a problem (an unreadable pidfile) was said just above
+                    log.warning(
+                        "component %s: no process matches %s%s; it reads as not running until one does",
+                        self.component, self.selector, " any more" if self._matched else "",
+                    )
             return False
+        self._said_none = False
+        self._matched = True
         oldest = resolution.matches[0]
         if len(resolution.matches) > 1 and not self._said_several:
             pids = ", ".join(str(s.pid) for s in resolution.matches[:10])

@@ -224,7 +224,8 @@ class Agent:
             find = _finder(spec.selector, self._procfs, exclude)
         return MonitoredComponent(
             name=name,
-            watch=ProcessWatch(name, find, self._procfs, tcp_tables=self._tcp_tables),
+            watch=ProcessWatch(name, find, self._procfs, tcp_tables=self._tcp_tables,
+                               selector=None if child is not None else spec.watch),
             rate=SamplingRate(policy),
             child=child,
             log_file=LogFollower(spec.log, f"component {name}") if spec.log else None,
