@@ -8,8 +8,12 @@ The other commands live with their floor (``qbfd.diagnoser.cli``,
 from __future__ import annotations
 
 import argparse
+import difflib
 import math
 import sys
+from typing import Sequence
+
+from qbfd.common.errors import ConfigError
 
 EXIT_OK = 0
 
@@ -31,6 +35,23 @@ def _err(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def _warn_unknown_observations(source: str, names: Sequence[str]) -> None:
+    """A warning for each observation that no built-in agent metric or derived observation provides."""
+    from qbfd.common.evidence import AGENT_METRICS, DERIVED, known_observation
+
+    known = sorted({*AGENT_METRICS, *DERIVED})
+    for name in names:
+        if known_observation(name):
+            continue
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        _err(
+            f"warning: {source}: observation {name!r} is no metric the built-in agent sends nor one the "
+            f"diagnoser derives, so it never has evidence unless another publisher sends it; {hint}"
+            f"known: {', '.join(known)}"
+        )
+
+
 def cmd_model_check(args: argparse.Namespace) -> int:
     from qbfd.common.model import load_any
 
@@ -43,10 +64,14 @@ def cmd_model_check(args: argparse.Namespace) -> int:
         )
         if spec.needs_baseline:
             print(f"  baseline learned during warm-up for: {list(spec.needs_baseline)}")
+        names = list(spec.observations)
     else:
         m = loaded.compiled
         assert m is not None
         print(f"{loaded.source}: ok: compiled model, states {list(m.states)}, observations {list(m.observation_names)}")
+        names = list(m.observation_names)
+    sys.stdout.flush()  # the verdict first, then what it may miss
+    _warn_unknown_observations(loaded.source, names)
     return EXIT_OK
 
 
@@ -54,6 +79,19 @@ def cmd_model_compile(args: argparse.Namespace) -> int:
     from qbfd.common.model import Baseline, load_any
 
     loaded = load_any(args.file)
+    observations = list(loaded.spec.observations) if loaded.spec is not None else []
+    for name, value in args.baseline:
+        given = f"--baseline {name}={value:g}"
+        if loaded.spec is None:
+            raise ConfigError(f"{given}: {loaded.source} is compiled already; a baseline changes nothing")
+        if name not in observations:
+            raise ConfigError(
+                f"{given}: model {loaded.source} has no observation {name!r}; "
+                f"a baseline counts for {', '.join(loaded.needs_baseline) or 'none of them'} "
+                f"(its observations: {', '.join(observations)})"
+            )
+        if name not in loaded.needs_baseline:
+            _err(f"note: {given}: {name} has no bins relative to a baseline: the value changes nothing")
     baseline = None
     if args.baseline:
         baseline = Baseline()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from qbfd.common import transport
-from qbfd.common.argtypes import positive, seconds
+from qbfd.common.argtypes import existing_file, positive, positive_int, seconds
 from qbfd.common.metrics import listen_address
 
 COMMANDS = ("deadlock", "endless_loop", "crash", "recover")
@@ -59,8 +59,10 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/eval", help="folder for results.json and the figures (default out/eval)")
     parser.add_argument("--quick", action="store_true", help="a coarse sub-grid that runs in well under a minute")
     parser.add_argument("--plugin", action="append", help="evaluate only these methods (repeatable)")
-    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: 2)")
-    parser.add_argument("--fixture", default=None, help="measured process levels (default: sim/fixtures/process_states.json)")
+    parser.add_argument("--workers", type=positive_int("worker processes"), default=None,
+                        help="worker processes (default: 2)")
+    parser.add_argument("--fixture", type=existing_file, default=None,
+                        help="measured process levels, JSON (default: sim/fixtures/process_states.json)")
     workloads = parser.add_argument_group("workload suite of real programs (--workloads)")
     workloads.add_argument("--workloads", action="store_true",
                            help="run real third-party programs through healthy phases and real failures, then evaluate")
