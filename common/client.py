@@ -306,8 +306,8 @@ class WatchView:
         if age is None:
             waited = max(0.0, now - self.started)
             if self.diagnoser is None and (self.asked or waited > limit):
-                heard = "no liveliness token, no replies" if self.asked else f"nothing heard for {waited:.0f} s"
-                return f"diagnoser gone or not started: {heard}; is `qbfd diagnoser` running on this router?"
+                heard = "no token, no replies" if self.asked else f"nothing heard for {waited:.0f} s"
+                return f"diagnoser gone or not started: {heard}"
             return "waiting for the diagnoser"
         if age > limit:
             why = " (its liveliness token is still there: stuck, or its messages are lost)" if self.diagnoser else ""
@@ -404,6 +404,7 @@ def run_watch(args: argparse.Namespace) -> int:
     finally:
         session.close()
     if args.once and not view.has_data():
-        print("qbfd watch: no data: no estimate, robot or fleet state came", file=sys.stderr)
+        print("qbfd watch: no data: no estimate, robot or fleet state came; is `qbfd diagnoser` running, "
+              "connected to the same router?", file=sys.stderr)
         return 1
     return 0

@@ -236,7 +236,7 @@ def test_no_data_is_status_1_for_get_and_watch_once_alike():
         elsewhere = qbfd("get", "robots/**", "--connect", endpoint)
         refused(elsewhere, 1, "'robots/**'", "matches no qbfd key")
         watch = qbfd("watch", "--once", "--connect", endpoint)
-        refused(watch, 1, "no data")
+        refused(watch, 1, "no data", "is `qbfd diagnoser` running")
         assert "diagnoser gone or not started" in watch.stdout, watch.stdout
 
 
@@ -350,7 +350,7 @@ def test_once_without_token_or_reply_says_gone_at_once():
     """`watch --once` asks for the tokens: with none and no reply it need not wait to say the diagnoser is gone."""
     view = WatchView(started=0.0)
     view.asked = True
-    assert view.status(0.1).startswith("diagnoser gone or not started: no liveliness token, no replies")
+    assert view.status(0.1) == "diagnoser gone or not started: no token, no replies"
 
 
 def test_robots_that_left_are_marked():
