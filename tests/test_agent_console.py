@@ -229,3 +229,26 @@ def test_event_counter_and_rate_reader():
     assert reader.rate(counter.count, 2.0) == 20.0
     assert reader.rate(counter.count, 1.0) == 0.0
     assert reader.rate(counter.count, 0.0) == 0.0
+
+
+def test_pipe_relay_names_every_line_once():
+    """With a prefix, each line passed on starts with it once, also a line too long to hold that goes on in parts."""
+    out = io.BytesIO()
+    read_end, writer = os.pipe()
+    relay = PipeRelay(read_end, out, "c stdout", b"[c] ")
+    os.write(writer, b"one\ntwo\nthr")
+    relay.read_available()
+    assert out.getvalue() == b"[c] one\n[c] two\n"
+    os.write(writer, b"ee\n")
+    relay.read_available()
+    assert out.getvalue() == b"[c] one\n[c] two\n[c] three\n"
+    for _ in range(2):  # 80 KB without a newline: more than the relay holds back
+        os.write(writer, b"x" * 40000)
+        relay.read_available()
+    os.write(writer, b"end\nlast")
+    os.close(writer)
+    while not relay.closed:  # the last line, without its newline, is passed on at end of file
+        relay.read_available()
+    assert out.getvalue() == b"[c] one\n[c] two\n[c] three\n[c] " + b"x" * 80000 + b"end\n[c] last\n"
+    assert relay.lines == 5
+    os.close(read_end)
