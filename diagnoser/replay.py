@@ -44,7 +44,7 @@ from qbfd.diagnoser.plugins import DiagnosisPlugin, create, plugin_class
 WARMUP_MIN_SAMPLES = 5
 
 #: The names a trace line may give its component by: robot, component (None when absent).
-StreamKey = tuple["str | None", "str | None"]
+StreamKey = tuple[str | None, str | None]
 
 
 @dataclass(frozen=True)
