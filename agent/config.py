@@ -5,7 +5,7 @@ the default shown)::
 
     robot = "r1"            # the robot this host belongs to
     min_interval = 1.0      # fastest sampling, seconds (after a change, or when hinted)
-    max_interval = 5.0      # slowest sampling, seconds (while all is steady)
+    max_interval = 2.0      # slowest sampling, seconds (while all is steady)
     threshold = 0.25        # relative change of a metric that counts as a change
     growth = 1.5            # factor the interval grows by per steady sample
     grace_period = 5.0      # seconds between SIGTERM and SIGKILL of supervised children
@@ -175,7 +175,7 @@ class AgentConfig(BaseModel):
 
     robot: Annotated[str, _name("robot")]
     min_interval: PositiveSeconds = 1.0
-    max_interval: PositiveSeconds = 5.0
+    max_interval: PositiveSeconds = 2.0
     threshold: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.25
     growth: Annotated[float, Field(gt=1, allow_inf_nan=False)] = 1.5
     grace_period: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 5.0

@@ -102,7 +102,7 @@ class RatePolicy:
     """
 
     min_interval: float = 1.0
-    max_interval: float = 5.0
+    max_interval: float = 2.0
     threshold: float = 0.25
     growth: float = 1.5
     floors: Mapping[str, float] | None = None

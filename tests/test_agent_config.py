@@ -85,7 +85,7 @@ def test_inputs_from_the_file_and_the_flag_add_up(tmp_path: Path):
         ('robot = "r1"\n[components."a b"]\nwatch = "pid:1"\n', "components.a b: component name 'a b' contains ' '"),
         ('robot = "r1"\nmin_interval = 0\n[components.a]\nwatch = "pid:1"\n', "min_interval: input should be greater than 0, got 0"),
         ('robot = "r1"\nmin_interval = true\n[components.a]\nwatch = "pid:1"\n', "min_interval: input should be a valid number, got True"),
-        ('robot = "r1"\nmin_interval = 9\n[components.a]\nwatch = "pid:1"\n', "min_interval 9.0 is above max_interval 5.0"),
+        ('robot = "r1"\nmin_interval = 9\n[components.a]\nwatch = "pid:1"\n', "min_interval 9.0 is above max_interval 2.0"),
         ('robot = "r1"\nspeed = 2\n[components.a]\nwatch = "pid:1"\n', "speed: unknown field (value 2)"),
         ('robot = "r1"\n[components.a]\nwatch = "pid:1"\ntopics = ["a//b"]\n', "components.a.topics.0: 'a//b' is not a zenoh key expression"),
         ('robot = "r1"\n[components.a]\nwatch = "pid:1"\ninputs = ["x", "a//b"]\n', "components.a.inputs.1: 'a//b' is not a zenoh key expression"),
