@@ -95,6 +95,11 @@ class ObservationSpec(_Strict):
     #: idling matches better (the generic model's thread states), or idling
     #: would drift into a deadlock.
     learned_above: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
+    #: Likewise, the share moved to the levels below the lowest one the
+    #: warm-up saw, except the lowest level of all: a healthy component gets
+    #: slower than its warm-up (a busy host, a quiet hour), while its
+    #: silence (the lowest level, a deadlock's) stays as unlikely as before.
+    learned_below: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
 
     @model_validator(mode="after")
     def _shapes(self) -> "ObservationSpec":
@@ -502,6 +507,14 @@ def _learned_row(name: str, o: ObservationSpec, edges: np.ndarray, baseline: Bas
         moved = min(o.learned_above, row[donors].sum() / 2)
         row[donors] *= 1.0 - moved / row[donors].sum()
         row[highest + 1 :] += moved / (k - 1 - highest)
+    # the lowest level dwelt in; the levels between it and the lowest level
+    # of all (silence, a deadlock's) get learned_below, silence itself never
+    lowest = int(np.flatnonzero(counts >= LEARNED_SEEN * counts.sum())[0])
+    if o.learned_below > 0 and lowest >= 2:
+        donors = slice(lowest, k)
+        moved = min(o.learned_below, row[donors].sum() / 2)
+        row[donors] *= 1.0 - moved / row[donors].sum()
+        row[1:lowest] += moved / (lowest - 1)
     return row
 
 

@@ -366,6 +366,21 @@ def test_learned_above_moves_mass_to_the_levels_the_warm_up_never_reached(tmp_pa
           0.9 * np.array([0, 1, 4, 1]) / 6 + 0.025)
 
 
+def test_learned_below_moves_mass_to_slower_levels_but_never_to_silence(tmp_path):
+    """learned_below b: the levels between the lowest of all and the lowest seen get b, the lowest of all nothing."""
+    spec = load_model(write(tmp_path, RELATIVE))
+    spec.observations["rate"] = spec.observations["rate"].model_copy(update={"learned_below": 0.2})
+    # samples 10 x5, 30 -> median 10, edges [1, 5, 20], counts [0, 0, 5, 1]: 'low' and 'zero' never seen
+    baseline = Baseline({"rate": [10.0, 10.0, 10.0, 10.0, 10.0, 30.0]})
+    row = compile_model(spec, baseline).model.observation("rate").cpt[0]
+    plain = 0.9 * np.array([0, 0, 5, 1]) / 6 + 0.025
+    donors = plain[2:].sum()
+    close(row, [plain[0], plain[1] + 0.2, plain[2] * (1 - 0.2 / donors), plain[3] * (1 - 0.2 / donors)])
+    # a warm-up that was slow already ('low' seen): only silence is below, and it gets nothing
+    slow = Baseline({"rate": [4.0, 4.0, 10.0, 10.0, 10.0, 10.0]})
+    close(compile_model(spec, slow).model.observation("rate").cpt[0], 0.9 * np.array([0, 2, 4, 0]) / 6 + 0.025)
+
+
 def test_learned_row_for_absolute_bins(tmp_path):
     """A learned absolute observation histograms the samples over its fixed edges."""
     # beat: edges [0.5], K = 2, noise 0.05; samples 1, 1, 1, 0 -> counts [1, 3], n = 4
