@@ -12,7 +12,10 @@ Robot and component names become single key chunks, so they are restricted to
 ``[A-Za-z0-9_.-]+``: anything else could be a zenoh wildcard (``*``, ``$*``),
 a chunk separator (``/``), a forbidden character (``?``, ``#``) or a verbatim
 chunk (leading ``@``), and would silently publish to, or subscribe on, a
-different set of keys than intended.
+different set of keys than intended. ``.`` and ``..`` are refused too: they
+mean "here" and "up" to every path, file name and URL they end up in. At
+most :data:`MAX_NAME_LENGTH` characters, so that every message naming
+components stays far below the message limit and a name fits a log line.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ __all__ = [
     "FLEET_KEY",
     "NAME_PATTERN",
     "PREFIX",
+    "MAX_NAME_LENGTH",
     "KeyKind",
     "ParsedKey",
     "agent_key",
@@ -53,6 +57,8 @@ PREFIX = "qbfd"
 NAME_PATTERN = r"[A-Za-z0-9_.-]+"
 _NAME_RE = re.compile(NAME_PATTERN)
 _NAME_CHAR_RE = re.compile(r"[A-Za-z0-9_.-]")
+#: The longest robot or component name, in characters (each is one byte).
+MAX_NAME_LENGTH = 64
 
 FLEET_KEY = f"{PREFIX}/fleet"
 ALL_OBS = f"{PREFIX}/*/*/obs"
@@ -110,6 +116,15 @@ def validate_name(value: object, what: str = "robot") -> str:
         raise InvalidNameError(
             f"{what} name {_show(value)} contains {bad!r}; "
             f"names must match {NAME_PATTERN}"
+        )
+    if len(value) > MAX_NAME_LENGTH:
+        raise InvalidNameError(
+            f"{what} name {_show(value)} is {len(value)} characters long, "
+            f"more than {MAX_NAME_LENGTH}"
+        )
+    if value in (".", ".."):
+        raise InvalidNameError(
+            f"{what} name {value!r} is refused: it means a directory in every path it ends up in"
         )
     return value
 

@@ -17,6 +17,7 @@ from qbfd.common.keys import (
     ALL_OBS,
     ALL_STATES,
     FLEET_KEY,
+    MAX_NAME_LENGTH,
     ParsedKey,
     estimate_key,
     fleet_key,
@@ -28,7 +29,7 @@ from qbfd.common.keys import (
     validate_name,
 )
 
-NAMES = st.from_regex(r"[A-Za-z0-9_.-]{1,32}", fullmatch=True)
+NAMES = st.from_regex(r"[A-Za-z0-9_.-]{1,32}", fullmatch=True).filter(lambda n: n not in (".", ".."))
 COMPONENT_BUILDERS = {"obs": obs_key, "estimate": estimate_key, "hint": hint_key}
 FORBIDDEN = ["*", "**", "$*", "$", "/", "?", "#", " ", "\t", "\n", ":", "é", "\x00"]
 
@@ -134,17 +135,33 @@ def test_huge_bad_name_gives_a_short_message():
     assert len(str(info.value)) < 300
 
 
-@pytest.mark.parametrize("name", ["r1", "a.b", "a-b_c", ".", "..", "A9", "_"])
+@pytest.mark.parametrize("name", ["r1", "a.b", "a-b_c", "...", ".a", "A9", "_", "x" * MAX_NAME_LENGTH])
 def test_valid_names_are_returned_unchanged(name):
     """A name matching the pattern is returned as is."""
     assert validate_name(name, "component") == name
 
 
+@pytest.mark.parametrize("name", [".", ".."])
+def test_dot_and_dot_dot_are_refused(name):
+    """'.' and '..' match the pattern but mean a directory wherever a name becomes a path."""
+    with pytest.raises(InvalidNameError, match=f"component name {name!r} is refused"):
+        validate_name(name, "component")
+
+
+def test_names_longer_than_the_limit_are_refused_with_a_short_message():
+    """One character over MAX_NAME_LENGTH is refused, naming the length; a 40,000-character name too, briefly."""
+    with pytest.raises(InvalidNameError, match=f"{MAX_NAME_LENGTH + 1} characters long, more than {MAX_NAME_LENGTH}"):
+        validate_name("a" * (MAX_NAME_LENGTH + 1), "robot")
+    with pytest.raises(InvalidNameError) as info:
+        parse_key(f"qbfd/r1/{'c' * 40_000}/obs")
+    assert "component name" in str(info.value) and len(str(info.value)) < 400
+
+
 @settings(derandomize=True, database=None, max_examples=300)
 @given(name=st.text(max_size=20))
 def test_validate_name_accepts_exactly_the_pattern(name):
-    """Arbitrary text is accepted if and only if it fully matches [A-Za-z0-9_.-]+."""
-    if re.fullmatch(r"[A-Za-z0-9_.-]+", name, flags=re.ASCII):
+    """Arbitrary text is accepted if and only if it fully matches [A-Za-z0-9_.-]+ and is not '.' or '..'."""
+    if re.fullmatch(r"[A-Za-z0-9_.-]+", name, flags=re.ASCII) and name not in (".", ".."):
         assert validate_name(name) == name
     else:
         with pytest.raises(InvalidNameError, match="robot name"):

@@ -124,7 +124,7 @@ def check_decodes_or_refuses(data, kind):
 
 # --- hypothesis strategies ---------------------------------------------------
 
-names = st.from_regex(r"[A-Za-z0-9_.-]{1,16}", fullmatch=True)
+names = st.from_regex(r"[A-Za-z0-9_.-]{1,16}", fullmatch=True).filter(lambda n: n not in (".", ".."))
 seqs = st.integers(0, 2**64 - 1)
 finite = st.floats(allow_nan=False, allow_infinity=False) | st.integers(-(2**63), 2**63)
 non_negative = st.floats(min_value=0, allow_nan=False, allow_infinity=False) | st.integers(
@@ -460,7 +460,8 @@ def test_oversize_message_is_refused():
 
 def test_oversize_message_is_not_encoded():
     """encode refuses a message that every receiver would refuse."""
-    message = Observation.model_validate(observation_dict(robot="r" * MAX_MESSAGE_BYTES))
+    # built without validation: a valid name can no longer be that long
+    message = Observation.model_construct(**observation_dict(robot="r" * MAX_MESSAGE_BYTES))
     with pytest.raises(ValueError, match="more than MAX_MESSAGE_BYTES"):
         encode(message)
 
