@@ -14,7 +14,8 @@ structure", after Boudali and Dugan's reliability networks):
 
 Component failures are taken as independent, so P(gate fails) is exact: the
 probability that at least k of n independent events happen (a Poisson
-binomial tail, computed by dynamic programming over the children). The fleet
+binomial tail, in one pass over the children for ``any`` and ``all`` and by
+dynamic programming up to the threshold for ``k_of_n``). The fleet
 is an ``any`` gate over robots by default, and also reports the expected
 number of failed robots (the sum of their probabilities).
 
@@ -30,6 +31,7 @@ number is old.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Iterable, Literal, Mapping, Sequence, Union
 
@@ -91,19 +93,65 @@ def any_of(names: Iterable[str]) -> Gate:
     return Gate(gate="any", children=sorted(set(names)))
 
 
-def p_at_least(k: int, probabilities: Sequence[float]) -> float:
-    """P(at least k of independent events happen), exactly, by dynamic programming.
+def poisson_binomial(probabilities: Sequence[float]) -> list[float]:
+    """The whole distribution of the number of independent events that happen.
 
-    ``dist[j]`` holds P(exactly j events among the children seen so far).
+    Element j is P(exactly j of them), by dynamic programming over the
+    events: O(n²) for n events. :func:`p_at_least` needs only a tail.
     """
-    if k <= 0:
-        return 1.0
     dist = [1.0] + [0.0] * len(probabilities)
     for p in probabilities:
         for j in range(len(dist) - 1, 0, -1):
             dist[j] = dist[j] * (1.0 - p) + dist[j - 1] * p
         dist[0] *= 1.0 - p
-    return min(1.0, max(0.0, sum(dist[k:])))
+    return dist
+
+
+def _clip(p: float) -> float:
+    return min(1.0, max(0.0, p))
+
+
+def p_at_least(k: int, probabilities: Sequence[float]) -> float:
+    """P(at least k of n independent events happen), exactly.
+
+    O(n) for k = 1 (``any``) and k = n (``all``), O(n·min(k, n-k+1)) in
+    between, since only counts below the threshold need telling apart.
+    Every path adds up products of probabilities and never subtracts two
+    close numbers, so a tiny result keeps its relative precision (1 - P(none)
+    would round P(any of a few 1e-20 events) to 0).
+    """
+    n = len(probabilities)
+    if k <= 0:
+        return 1.0
+    if k > n:
+        return 0.0
+    if k == n:
+        return _clip(math.prod(probabilities))
+    if k == 1:
+        # P(any) = 1 - prod(1 - p), with -expm1(sum log1p(-p)) for the precision
+        if any(p >= 1.0 for p in probabilities):
+            return 1.0
+        return _clip(-math.expm1(math.fsum(math.log1p(-p) for p in probabilities)))
+    if k <= n - k + 1:
+        # below[j]: P(exactly j events so far) for j < k; at_least: P(k or more)
+        below = [1.0] + [0.0] * (k - 1)
+        at_least = 0.0
+        for p in probabilities:
+            q = 1.0 - p
+            at_least += below[k - 1] * p
+            for j in range(k - 1, 0, -1):
+                below[j] = below[j] * q + below[j - 1] * p
+            below[0] *= q
+        return _clip(at_least)
+    # at least k events is at most m = n - k non-events: count those instead
+    m = n - k
+    fewer = [1.0] + [0.0] * m  # P(exactly j non-events so far), j <= m
+    for p in probabilities:
+        q = 1.0 - p
+        for j in range(m, 0, -1):
+            fewer[j] = fewer[j] * p + fewer[j - 1] * q
+        fewer[0] *= p
+    return _clip(math.fsum(fewer))
 
 
 @dataclass(frozen=True)

@@ -3,12 +3,22 @@
 from __future__ import annotations
 
 import itertools
+import math
 import random
 
 import pytest
 from pydantic import ValidationError
 
-from qbfd.diagnoser.recombination import ChildState, Gate, any_of, evaluate, expected_failed, p_at_least, worst
+from qbfd.diagnoser.recombination import (
+    ChildState,
+    Gate,
+    any_of,
+    evaluate,
+    expected_failed,
+    p_at_least,
+    poisson_binomial,
+    worst,
+)
 
 
 def brute_force(gate: Gate, p: dict[str, float]) -> float:
@@ -63,6 +73,52 @@ def test_p_at_least_simple_cases():
     assert p_at_least(2, [0.1, 0.2]) == pytest.approx(0.02)
     assert p_at_least(2, [0.5, 0.5, 0.5]) == pytest.approx(0.5)
     assert p_at_least(0, []) == 1.0 and p_at_least(1, []) == 0.0
+
+
+def enumerate_tail(k: int, p: list[float]) -> float:
+    """P(at least k events) as the sum over every event combination with k or more (2^n terms)."""
+    total = 0.0
+    for states in itertools.product([False, True], repeat=len(p)):
+        if sum(states) >= k:
+            prob = 1.0
+            for pi, happens in zip(p, states):
+                prob *= pi if happens else 1 - pi
+            total += prob
+    return total
+
+
+def random_probabilities(rng: random.Random, n: int) -> list[float]:
+    """Probabilities as estimates give them: certain, impossible, tiny, near one and anything between."""
+    return [rng.choice([0.0, 1.0, 1e-9, 1 - 1e-9, rng.random(), rng.random(), rng.random()]) for _ in range(n)]
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_tail_matches_enumeration_for_every_threshold(seed):
+    """The one-pass any/all and the thresholded k_of_n agree with all 2^n combinations, for every k of n <= 10."""
+    rng = random.Random(1000 + seed)
+    p = random_probabilities(rng, rng.randint(1, 10))
+    for k in range(0, len(p) + 2):
+        assert p_at_least(k, p) == pytest.approx(enumerate_tail(k, p), abs=1e-12), k
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_tail_matches_the_whole_distribution_on_large_inputs(seed):
+    """For n up to 300 and every k, the tail agrees with the sum over the full O(n^2) distribution."""
+    rng = random.Random(2000 + seed)
+    p = random_probabilities(rng, rng.randint(11, 300))
+    dist = poisson_binomial(p)
+    assert math.fsum(dist) == pytest.approx(1.0, abs=1e-9)
+    for k in sorted({1, 2, 3, len(p) // 2, len(p) - 2, len(p) - 1, len(p)} | set(rng.sample(range(1, len(p) + 1), 5))):
+        assert p_at_least(k, p) == pytest.approx(math.fsum(dist[k:]), abs=1e-12), k
+
+
+def test_tiny_tails_keep_their_relative_precision():
+    """P(any of three 1e-20 events) is 3e-20, not 0; P(all of them) is 1e-60; both relative to 1e-9."""
+    p = [1e-20, 1e-20, 1e-20]
+    assert p_at_least(1, p) == pytest.approx(3e-20, rel=1e-9)
+    assert p_at_least(2, p) == pytest.approx(3e-40, rel=1e-9)
+    assert p_at_least(3, p) == pytest.approx(1e-60, rel=1e-9)
+    assert p_at_least(1, [1e-300] * 10_000) == pytest.approx(1e-296, rel=1e-9)
 
 
 def test_redundant_pair_survives_one_failure_and_fails_with_both():
