@@ -14,6 +14,10 @@ wherever a float is expected.  Non-finite floats are refused everywhere.
 
 On the wire ``v`` is required, even though it defaults to 1 when a model is
 built in Python: a message without a version is refused, not guessed.
+
+Fields added since version 1 are optional and left off the wire while they
+hold their default (:data:`_OPTIONAL`), so a receiver that predates them
+still takes every message that does not use them.
 """
 
 from __future__ import annotations
@@ -126,6 +130,9 @@ class Observation(_Message):
     metrics: Annotated[
         dict[MetricName, NonNegativeFloat], Field(max_length=MAX_METRICS)
     ]
+    #: Drawn at random when the agent starts: a different one means a new
+    #: agent process, whose ``seq`` and ``t`` say nothing about the old one's.
+    incarnation: Seq | None = None
 
 
 class Estimate(_Message):
@@ -170,6 +177,8 @@ class RobotState(_Message):
 
     ``failed`` and ``stale`` list the components detected as failed and the
     components whose evidence is stale; both are keys of ``components``.
+    A robot with more components than one message holds lists the worst
+    first and counts the ones left out in ``omitted``.
     """
 
     robot: RobotName
@@ -181,6 +190,7 @@ class RobotState(_Message):
     failed: list[ComponentName]
     stale: list[ComponentName]
     message: str = ""
+    omitted: Annotated[int, Field(ge=0)] = 0
 
     @model_validator(mode="after")
     def _listed_components_exist(self) -> RobotState:
@@ -216,7 +226,8 @@ class FleetState(_Message):
     """The aggregated state of the fleet.
 
     ``p_failure`` is P(at least one robot failed) and ``expected_failed`` the
-    expected number of failed robots.
+    expected number of failed robots, over every robot; ``robots`` lists the
+    worst first as far as one message holds them, ``omitted`` counts the rest.
     """
 
     t: FiniteFloat
@@ -225,6 +236,7 @@ class FleetState(_Message):
     level: Level
     robots: dict[RobotName, Level]
     message: str = ""
+    omitted: Annotated[int, Field(ge=0)] = 0
 
 
 Message = Observation | Estimate | RobotState | FleetState | Hint
@@ -241,6 +253,13 @@ _MODELS: dict[str, type[_Message]] = {
 
 _M = TypeVar("_M", bound=_Message)
 
+#: Fields added after version 1, per model: not encoded while at their default.
+_OPTIONAL: dict[type[_Message], dict[str, Any]] = {
+    Observation: {"incarnation": None},
+    RobotState: {"omitted": 0},
+    FleetState: {"omitted": 0},
+}
+
 # Bad values are shown in messages, abridged: reprlib bounds the length and
 # the depth, so a hostile value cannot make the message huge or blow the stack.
 _REPR = reprlib.Repr()
@@ -256,7 +275,11 @@ def encode(model: Message) -> bytes:
     Raises ValueError if the result would exceed :data:`MAX_MESSAGE_BYTES`,
     since every receiver would refuse it: better to fail at the source.
     """
-    data = msgpack.packb(model.model_dump(mode="python"))
+    fields = model.model_dump(mode="python")
+    for name, default in _OPTIONAL.get(type(model), {}).items():
+        if fields[name] == default:
+            del fields[name]
+    data = msgpack.packb(fields)
     if len(data) > MAX_MESSAGE_BYTES:
         raise ValueError(
             f"{type(model).__name__} encodes to {len(data)} bytes, "

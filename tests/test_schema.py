@@ -263,10 +263,25 @@ def test_each_model_round_trips(kind, valid, decoder):
 
 
 def test_encoding_is_plain_msgpack_of_the_dump():
-    """The wire form is the msgpack of the model's dump, including the version."""
+    """The wire form is the msgpack of the model's dump, including the version, without later fields at their default."""
     message = Observation.model_validate(observation_dict())
-    assert msgpack.unpackb(encode(message)) == message.model_dump()
+    assert msgpack.unpackb(encode(message)) == {k: v for k, v in message.model_dump().items() if k != "incarnation"}
     assert message.model_dump()["v"] == 1
+
+
+def test_fields_added_later_are_sent_only_when_used_and_read_either_way():
+    """incarnation and omitted are left off at their default (what a version-1 reader knows), kept otherwise."""
+    plain = Observation.model_validate(observation_dict())
+    assert set(msgpack.unpackb(encode(plain))) == set(observation_dict())
+    assert decode_observation(msgpack.packb(observation_dict())).incarnation is None
+    tagged = Observation.model_validate(observation_dict(incarnation=2**63 + 5))
+    assert msgpack.unpackb(encode(tagged))["incarnation"] == 2**63 + 5
+    assert decode_observation(encode(tagged)) == tagged
+    state = RobotState(robot="r1", t=1.0, p_failure=0.0, level="OK", detection="ok", components={"a": "OK"},
+                       failed=[], stale=[])
+    assert "omitted" not in msgpack.unpackb(encode(state))
+    more = state.model_copy(update={"omitted": 7})
+    assert decode_robot_state(encode(more)).omitted == 7
 
 
 def test_fast_observation_decoder_agrees():
