@@ -20,6 +20,7 @@ from typing import Sequence
 import zenoh
 
 from qbfd.common.errors import ConfigError
+from qbfd.common.secure import check_secrets
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Protocols whose address is HOST:PORT.
@@ -135,6 +136,7 @@ def make_config(
         problems = [p for e in connect or () if (p := endpoint_problem(e))]
         problems += [p for e in listen or () if (p := endpoint_problem(e, listen=True))]
         raise ConfigError("; ".join(problems) or f"invalid zenoh endpoint: {zenoh_reason(exc)}") from None
+    check_secrets(config, config_file, _endpoints(config, "connect") + _endpoints(config, "listen"))
     return config
 
 
