@@ -47,7 +47,6 @@ class ComponentCounters:
     seq_gaps: int = 0  # observations lost between agent and diagnoser (seq jumps)
     out_of_order: int = 0
     plugin_errors: int = 0
-    predict_steps: int = 0
 
     def add(self, other: "ComponentCounters") -> None:
         for name in self.__dataclass_fields__:
@@ -78,6 +77,11 @@ class Component:
     deriver: EvidenceDeriver | None = None  # derived observations and demand gating (common/evidence.py)
     adapted: Baseline | None = None  # the baseline that keeps adapting after the warm-up
     last_adapt: float = 0.0
+    #: a new warm-up beside the running plug-in (a baseline reset, or a model the
+    #: configuration changed): learns only while that plug-in reads no failure
+    relearn: WarmUp | None = None
+    #: its agent came back after it had gone: stale until an observation of the new agent
+    awaiting_evidence: bool = False
 
 
 class DiagnosisEngine:
@@ -124,6 +128,7 @@ class DiagnosisEngine:
         comp.last_seq = obs.seq
         comp.last_source_t = obs.t
         comp.last_evidence = now
+        comp.awaiting_evidence = False
         evidence = dict(obs.metrics)
         evidence["alive"] = 1.0 if obs.alive else 0.0
         assert comp.deriver is not None
@@ -145,24 +150,26 @@ class DiagnosisEngine:
         if used:
             c.applied += 1
         estimate = self._step(comp, used, now, obs.seq)
+        if comp.relearn is not None:
+            return self._relearn(comp, evidence, obs.alive, estimate, now)
         self._adapt(comp, evidence, estimate, now)
         return estimate
 
     def tick(self, now: float) -> list[Estimate]:
-        """Predict-only steps for components without evidence for a slice; staleness.
+        """Re-stamp estimates that waited a slice for evidence, and follow staleness.
 
-        Called at least once per slice by the service, so an estimate never
-        waits for evidence to move on.
+        Called at least once per slice by the service. Without evidence the
+        belief stays where the last evidence left it: the time elapsed is
+        predicted over with the next observation (:meth:`_step`), never by
+        itself, so the model's recovery rates cannot carry a failing
+        component, least of all a stale one, towards ok.
         """
         out = []
         slice_s = self.settings.slice
         for comp in self.components.values():
-            stale = self._is_stale(comp, now)
-            if comp.plugin is not None and now - comp.last_step >= slice_s:
-                out.append(self._step(comp, None, now, comp.last_seq))
-            elif comp.estimate is not None and stale != comp.estimate.stale:
-                out.append(self._publish(comp, self._restamp(comp, now)))
-            elif comp.plugin is None and comp.estimate is not None and now - comp.last_publish >= slice_s:
+            if comp.estimate is None:
+                continue
+            if self._is_stale(comp, now) != comp.estimate.stale or now - comp.last_publish >= slice_s:
                 out.append(self._publish(comp, self._restamp(comp, now)))
         return out
 
@@ -198,12 +205,79 @@ class DiagnosisEngine:
         return total
 
     def agent_alive(self, robot: str, alive: bool, now: float) -> list[Estimate]:
-        """The robot's agent liveliness token appeared or vanished."""
+        """The robot's agent liveliness token appeared or vanished.
+
+        An agent that comes back leaves its components STALE until it sends
+        them new observations: what they read before it went is no news.
+        """
         if alive:
+            if robot in self.agents_gone:
+                for c in self.components.values():
+                    if c.robot == robot:
+                        c.awaiting_evidence = True
             self.agents_gone.discard(robot)
         else:
             self.agents_gone.add(robot)
         return [self._publish(c, self._restamp(c, now)) for c in self.components.values() if c.robot == robot and c.estimate]
+
+    def reset_baseline(self, robot: str, name: str, now: float) -> str | None:
+        """Learn the component's baseline again (it was learned from a bad period); None if unknown.
+
+        A component still warming up starts its warm-up again. One with a
+        plug-in keeps it, so it is never blind, while a new warm-up runs
+        beside it (:meth:`_relearn`). Returns what was done, in words.
+        """
+        comp = self.components.get((robot, name))
+        if comp is None:
+            return None
+        if not comp.rule.model.needs_baseline:
+            return f"{robot}/{name}: model {comp.rule.model.source} learns no baseline, nothing to reset"
+        warm = WarmUp(self.settings.warmup, self.settings.warmup_min_samples)
+        if comp.plugin is None:
+            comp.warm, comp.not_running_since, comp.error = warm, None, ""
+            what = "its warm-up starts again"
+        else:
+            comp.relearn = warm
+            what = "the current model diagnoses while a new warm-up learns, only while it reads no failure"
+        log.info("%s/%s: baseline reset: %s", robot, name, what)
+        return f"baseline of {robot}/{name} reset: {what} ({self.settings.warmup:g} s, {self.settings.warmup_min_samples} samples at least)"
+
+    def _relearn(
+        self, comp: Component, evidence: dict[str, float], alive: bool, estimate: Estimate, now: float
+    ) -> Estimate:
+        """A new baseline learned beside the running plug-in, which it replaces once complete.
+
+        A sample is learned only from a running process that the running
+        plug-in does not believe failed, so a failure is never learned as
+        normal; the swap waits for such a step too. The belief is carried
+        over when the new plug-in can take it.
+        """
+        warm = comp.relearn
+        assert warm is not None and comp.plugin is not None and comp.deriver is not None
+        if not alive or estimate.detection == "failure":
+            return estimate
+        warm.add(evidence, True, now)
+        if not warm.done(now):
+            return estimate
+        comp.relearn = None
+        previous = comp.plugin
+        try:
+            result = comp.rule.model.compile(warm.baseline)
+            plugin = create(comp.rule.plugin, result.model, comp.rule.settings)
+        except Exception as exc:  # the new baseline does not fit: keep the model in use
+            log.error("%s/%s: new baseline not used: %s", comp.robot, comp.name, exc)
+            return estimate
+        try:
+            plugin.restore(previous.snapshot())
+        except Exception:  # another plug-in or other states: the new one starts from its prior
+            pass
+        comp.plugin = plugin
+        comp.deriver.use_model(result.model)
+        if self.settings.adapt_every > 0:
+            comp.adapted = warm.baseline.window(self.settings.adapt_window)
+            comp.last_adapt = now
+        log.info("%s/%s: new baseline in use (%d samples)", comp.robot, comp.name, warm.samples)
+        return estimate
 
     # ------------------------------------------------------------ helpers
     def _component(self, robot: str, name: str, now: float) -> Component | None:
@@ -274,10 +348,11 @@ class DiagnosisEngine:
 
     def _step(self, comp: Component, evidence: dict[str, float] | None, now: float, seq: int | None) -> Estimate:
         assert comp.plugin is not None
-        dt = max(0.0, now - comp.last_step)
+        # a gap in the evidence longer than staleness is not predicted over:
+        # what happened meanwhile is unknown, and the model's recovery rates
+        # alone would carry a failure towards ok
+        dt = min(max(0.0, now - comp.last_step), self.stale_after(comp))
         comp.last_step = now
-        if evidence is None:
-            comp.counters.predict_steps += 1
         try:
             est = comp.plugin.step(evidence or None, dt)
             comp.last_plugin_estimate = est
@@ -300,7 +375,18 @@ class DiagnosisEngine:
         return max(15.0, 3.0 * longest)
 
     def _is_stale(self, comp: Component, now: float) -> bool:
-        return comp.robot in self.agents_gone or now - comp.last_evidence > self.stale_after(comp)
+        return (
+            comp.robot in self.agents_gone
+            or comp.awaiting_evidence
+            or now - comp.last_evidence > self.stale_after(comp)
+        )
+
+    def _stale_reason(self, comp: Component, now: float) -> str:
+        if comp.robot in self.agents_gone:
+            return "agent gone"
+        if comp.awaiting_evidence:
+            return "agent back, no new evidence yet"
+        return f"no evidence for {now - comp.last_evidence:.0f} s"
 
     def _estimate(self, comp: Component, now: float, seq: int | None) -> Estimate:
         est = comp.last_plugin_estimate
@@ -316,14 +402,17 @@ class DiagnosisEngine:
         if comp.error:
             level, message = "ERROR", comp.error
         elif stale:
-            level = "STALE"
-            message = "agent gone" if comp.robot in self.agents_gone else f"no evidence for {now - comp.last_evidence:.0f} s"
+            # the last evidenced diagnosis and p_failure stay: the level says they are old
+            level, message = "STALE", self._stale_reason(comp, now)
         elif detection == "failure":
             level, message = "ERROR", f"{diagnosis} (p_failure {p_failure:.2f})"
         elif p_failure >= self.settings.warn_p_failure:
             level, message = "WARN", f"uncertain (p_failure {p_failure:.2f})"
         else:
             level = "OK"
+        if comp.relearn is not None:
+            note = f"learning a new baseline: {comp.relearn.samples} samples, {comp.relearn.left(now):.0f} s left"
+            message = f"{message}; {note}" if message else note
         return Estimate(
             robot=comp.robot,
             component=comp.name,

@@ -62,14 +62,13 @@ def test_crash_is_diagnosed_from_a_dead_process(engine):
     assert est.diagnosis == "crash"
 
 
-def test_ticks_step_without_evidence_and_staleness_is_never_ok(engine):
-    """With no evidence the tick still steps every slice; after stale_after the estimate is STALE."""
+def test_ticks_restamp_without_evidence_and_staleness_is_never_ok(engine):
+    """With no evidence the tick re-stamps every slice, the belief unchanged; after stale_after the estimate is STALE."""
     t, seq = warmed(engine)
-    engine.observe(obs(seq, t, **NORMAL), t)
-    steps_before = engine.components[("r1", "planner")].counters.predict_steps
+    last = engine.observe(obs(seq, t, **NORMAL), t)
     out = engine.tick(t + 1.0)
     assert len(out) == 1 and out[0].level == "OK" and not out[0].stale
-    assert engine.components[("r1", "planner")].counters.predict_steps == steps_before + 1
+    assert out[0].t == last.t + 1.0 and out[0].posterior == last.posterior
     out = engine.tick(t + 6.0)
     assert out[0].stale and out[0].level == "STALE" and "no evidence" in out[0].message
 
@@ -82,7 +81,10 @@ def test_agent_gone_makes_its_components_stale(engine):
     assert [(e.robot, e.level) for e in out] == [("r1", "STALE")]
     assert engine.components[("r2", "b")].estimate.level != "STALE"
     out = engine.agent_alive("r1", True, t)
-    assert out[0].level != "STALE"
+    # back, it says nothing new until it sends a new observation
+    assert out[0].level == "STALE" and out[0].message == "agent back, no new evidence yet"
+    est = engine.observe(obs(seq, t + 0.5, component="a", **NORMAL), t + 0.5)
+    assert est.level == "OK" and not est.stale
 
 
 def test_sequence_gaps_are_counted(engine):
