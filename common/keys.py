@@ -8,6 +8,10 @@ The key space has one root, ``qbfd``, and five shapes::
     qbfd/<robot>/state                 the aggregated state of one robot
     qbfd/fleet                         the aggregated state of the whole fleet
 
+and one the diagnoser answers queries on, to act rather than to tell::
+
+    qbfd/<robot>/<component>/baseline/reset   learn the component's baseline again
+
 Robot and component names become single key chunks, so they are restricted to
 ``[A-Za-z0-9_.-]+``: anything else could be a zenoh wildcard (``*``, ``$*``),
 a chunk separator (``/``), a forbidden character (``?``, ``#``) or a verbatim
@@ -41,11 +45,13 @@ __all__ = [
     "KeyKind",
     "ParsedKey",
     "agent_key",
+    "baseline_reset_key",
     "estimate_key",
     "fleet_key",
     "hint_key",
     "obs_key",
     "obs_pattern",
+    "parse_baseline_reset",
     "parse_key",
     "state_key",
     "validate_name",
@@ -72,6 +78,7 @@ DIAGNOSER_KEY = f"{PREFIX}/diagnoser"
 
 KeyKind = Literal["obs", "estimate", "hint", "state", "fleet", "agent"]
 _COMPONENT_KINDS = ("obs", "estimate", "hint")
+BASELINE_RESET = "baseline/reset"
 
 # Bad names are shown in messages, abridged so that a hostile megabyte name
 # still gives a readable message.
@@ -148,6 +155,23 @@ def estimate_key(robot: str, component: str) -> str:
 def hint_key(robot: str, component: str) -> str:
     """Key the diagnoser asks the agent of one component for more evidence on."""
     return _component_key(robot, component, "hint")
+
+
+def baseline_reset_key(robot: str, component: str) -> str:
+    """Key a ``zenoh get`` makes the diagnoser learn the baseline of one component again on."""
+    return _component_key(robot, component, BASELINE_RESET)
+
+
+def parse_baseline_reset(key: str) -> tuple[str, str] | None:
+    """(robot, component) of a baseline reset key, None for any other key.
+
+    Raises :class:`InvalidNameError` for a reset key whose names are not
+    valid, wildcards included: a reset names exactly one component.
+    """
+    prefix, *chunks = key.split("/")
+    if prefix != PREFIX or len(chunks) != 4 or "/".join(chunks[2:]) != BASELINE_RESET:
+        return None
+    return validate_name(chunks[0], "robot"), validate_name(chunks[1], "component")
 
 
 def state_key(robot: str) -> str:

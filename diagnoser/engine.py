@@ -433,7 +433,9 @@ class DiagnosisEngine:
         """Before the plug-in exists: WARN while warming up, ERROR if the model could not be used."""
         assert comp.warm is not None
         stale = self._is_stale(comp, now)
-        down_for = now - comp.not_running_since if comp.not_running_since is not None else 0.0
+        # known up to the last evidence only: a stale component's process may be back by now
+        seen_until = comp.last_evidence if stale else now
+        down_for = seen_until - comp.not_running_since if comp.not_running_since is not None else 0.0
         if comp.error:
             # nothing to diagnose with: raise the alarm rather than read as healthy
             p_failure, detection, diagnosis, level, message = 1.0, "failure", "unknown", "ERROR", comp.error
@@ -442,8 +444,13 @@ class DiagnosisEngine:
             # not a warm-up to wait for (the model cannot weigh it without a baseline)
             states = comp.rule.model.states
             diagnosis = "crash" if "crash" in states else "unknown"
-            p_failure, detection, level = 1.0, "failure", "ERROR"
-            message = f"the process has not been running for {down_for:.0f} s (no baseline learned yet)"
+            p_failure, detection = 1.0, "failure"
+            if stale:  # the last evidenced diagnosis stays, its level says it is old
+                level = "STALE"
+                message = f"{self._stale_reason(comp, now)}; the process was not running for {down_for:.0f} s before"
+            else:
+                level = "ERROR"
+                message = f"the process has not been running for {down_for:.0f} s (no baseline learned yet)"
         else:
             p_failure, detection, diagnosis, level = 0.0, "ok", "ok", "STALE" if stale else "WARN"
             if obs is not None and not obs.alive:
