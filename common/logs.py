@@ -23,10 +23,20 @@ import json
 import logging
 import os
 import sys
+import time
 from datetime import datetime
 from typing import IO, Any
 
-__all__ = ["FORMATS", "LEVELS", "add_arguments", "configure", "set_stream", "under_journal"]
+__all__ = [
+    "FORMATS",
+    "LEVELS",
+    "RateLimitedLog",
+    "add_arguments",
+    "configure",
+    "set_stream",
+    "under_journal",
+    "worth_logging",
+]
 
 LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 FORMATS = ("text", "json")
@@ -144,3 +154,44 @@ def set_stream(stream: Any) -> None:
     for handler in logging.getLogger().handlers:
         if isinstance(handler, _Handler):
             handler.setStream(stream)
+
+
+def worth_logging(count: int, first: int = 3, every: int = 1000) -> bool:
+    """Whether the ``count``-th occurrence of a per-message refusal is logged: the first few, then every so often."""
+    return count <= first or count % every == 0
+
+
+class RateLimitedLog:
+    """Logs a recurring error the first ``first`` times, then at most once per ``period`` s.
+
+    For the errors of periodic tasks and of every message: one fault that
+    repeats each slice or each sample must not bury the log (nor cost more
+    than the work). ``what`` names the kind of error (a fixed string, so the
+    keys stay few); each line after the first ones says how many like it
+    were left out since the last.
+    """
+
+    def __init__(
+        self, logger: logging.Logger, period: float = 60.0, first: int = 3, clock: Any = time.monotonic
+    ) -> None:
+        self.logger = logger
+        self.period = period
+        self.first = first
+        self.clock = clock
+        self.counts: dict[str, int] = {}  # every occurrence, logged or not
+        self._left_out: dict[str, int] = {}
+        self._last: dict[str, float] = {}
+
+    def __call__(self, what: str, message: str, *args: Any, level: int = logging.ERROR, exc_info: bool = True) -> bool:
+        """Log ``message % args`` about ``what`` (with the traceback) unless too soon; True if logged."""
+        count = self.counts[what] = self.counts.get(what, 0) + 1
+        now = self.clock()
+        if count > self.first and now - self._last.get(what, -float("inf")) < self.period:
+            self._left_out[what] = self._left_out.get(what, 0) + 1
+            return False
+        left_out = self._left_out.pop(what, 0)
+        if left_out:
+            message = f"{message} ({left_out} more like it not logged in the last {self.period:g} s)"
+        self._last[what] = now
+        self.logger.log(level, message, *args, exc_info=exc_info)
+        return True

@@ -8,7 +8,9 @@ machine::
     slice = 1.0           # seconds per time slice: predict-only steps at least this often
     warmup = 30.0         # seconds of normal operation a baseline is learned from
     stale_after = 15.0    # no fresh evidence for this long: STALE (default: 3 x the agent's longest interval)
-    forget_after = 3600.0 # STALE and no evidence for this long: forgotten (0: never)
+    forget_after = 600.0  # STALE and no evidence for this long: forgotten unless in a structure (0: never)
+    max_clock_ahead = 60.0  # observations stamped further ahead of this clock are refused
+    max_seq_jump = 1000   # a sequence number further ahead of the last one is refused
 
     [[components]]        # first match wins; glob over "robot/component" or "component"
     match = "*/planner*"
@@ -31,9 +33,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from qbfd.common.errors import ConfigError, ModelError
+from qbfd.common.errors import ConfigError, InvalidNameError, ModelError
+from qbfd.common.keys import validate_name
 from qbfd.common.model import LoadedModel, load_any
 from qbfd.diagnoser.plugins import plugin_class
 from qbfd.diagnoser.recombination import Gate
@@ -53,8 +56,16 @@ class ServiceSettings(_Strict):
     stale_after: float | None = Field(default=None, gt=0)
     #: A component without evidence for this long (and STALE) is forgotten:
     #: its estimate, its share of the robot's state and its metrics series go.
-    #: 0 keeps every component for ever.
-    forget_after: float = Field(default=3600.0, ge=0)
+    #: Never one named in a robot's structure. 0 keeps every component for ever.
+    forget_after: float = Field(default=600.0, ge=0)
+    #: An observation whose source time is further ahead of the diagnoser's
+    #: wall clock than this is refused (counted): one forged far-future
+    #: stamp must not make the real samples after it look out of order.
+    max_clock_ahead: float = Field(default=60.0, gt=0)
+    #: An observation whose sequence number is further ahead of the last
+    #: one used than this is refused (counted), for the same reason; a
+    #: stream that keeps coming from there is taken up again (a resync).
+    max_seq_jump: int = Field(default=1000, ge=1)
     #: Components tracked at most; observations for more are counted and dropped.
     max_components: int = Field(default=100_000, ge=1)
     #: P(failure) from which an estimate is WARN (below the MAP alarm at 0.5).
@@ -98,6 +109,21 @@ class DiagnoserConfig(_Strict):
     components: list[ComponentRule] = Field(default_factory=list)
     robots: dict[str, RobotConfig] = Field(default_factory=dict)
     fleet: FleetConfig = Field(default_factory=FleetConfig)
+
+    @model_validator(mode="after")
+    def _names(self) -> "DiagnoserConfig":
+        """Robots and the leaves of structures are names of keys: the same rules as on the wire."""
+        try:
+            for robot, rc in self.robots.items():
+                validate_name(robot, "robot")
+                for leaf in rc.structure.leaves():
+                    validate_name(leaf, "component")
+            if self.fleet.structure is not None:
+                for leaf in self.fleet.structure.leaves():
+                    validate_name(leaf, "robot")
+        except InvalidNameError as exc:
+            raise ValueError(str(exc)) from None
+        return self
 
 
 @dataclass(frozen=True)

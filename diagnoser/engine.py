@@ -30,11 +30,12 @@ from dataclasses import dataclass, field
 from typing import Iterable
 
 from qbfd.common.evidence import EvidenceDeriver
+from qbfd.common.logs import worth_logging
 from qbfd.common.model import Baseline, WarmUp
-from qbfd.common.schema import Estimate, FleetState, Hint, Observation, RobotState
+from qbfd.common.schema import MAX_MESSAGE_BYTES, Estimate, FleetState, Hint, Observation, RobotState
 from qbfd.diagnoser.config import LoadedConfig, ResolvedRule
 from qbfd.diagnoser.plugins import DiagnosisPlugin, PluginEstimate, create
-from qbfd.diagnoser.recombination import ChildState, Gate, any_of, evaluate, expected_failed, worst
+from qbfd.diagnoser.recombination import LEVEL_RANK, ChildState, Gate, any_of, evaluate, expected_failed, worst
 
 log = logging.getLogger("qbfd.diagnoser")
 
@@ -46,11 +47,79 @@ class ComponentCounters:
     agent_restarts: int = 0
     seq_gaps: int = 0  # observations lost between agent and diagnoser (seq jumps)
     out_of_order: int = 0
+    seq_jumps: int = 0  # refused: seq further ahead of the last one than max_seq_jump
+    resyncs: int = 0  # a stream refused for a while taken up again (see DiagnosisEngine._in_sequence)
     plugin_errors: int = 0
 
     def add(self, other: "ComponentCounters") -> None:
         for name in self.__dataclass_fields__:
             setattr(self, name, getattr(self, name) + getattr(other, name))
+
+
+#: A refused stream is taken up again after this many observations in a row, over at least this long.
+RESYNC_SAMPLES = 3
+RESYNC_SECONDS = 1.0
+
+#: What the fixed fields of a robot or fleet state take at most, message
+#: included (:func:`_abridged`); the rest of a message is for its listing.
+_FIXED_BYTES = 2048
+_MESSAGE_CHARS = 600
+
+
+def _str_bytes(text: str) -> int:
+    """msgpack size of an ASCII string (names are ASCII)."""
+    n = len(text)
+    return n + (1 if n < 32 else 2 if n < 256 else 3)
+
+
+def _fit(levels: dict[str, str], p_failure: dict[str, float], twice: set[str]) -> tuple[list[str], int]:
+    """Which of ``levels`` one message lists, worst first, and how many it leaves out.
+
+    Every entry costs its name and level, the names in ``twice`` their name
+    once more (a robot state lists the failed and stale again).
+    """
+    cost = {n: _str_bytes(n) + 6 + (_str_bytes(n) if n in twice else 0) for n in levels}
+    budget = MAX_MESSAGE_BYTES - _FIXED_BYTES
+    if sum(cost.values()) <= budget:
+        return list(levels), 0
+    order = sorted(levels, key=lambda n: (-LEVEL_RANK[levels[n]], -p_failure.get(n, 0.0), n))
+    listed: list[str] = []
+    for name in order:
+        budget -= cost[name]
+        if budget < 0:
+            break
+        listed.append(name)
+    return listed, len(levels) - len(listed)
+
+
+def _abridged(what: str, names: Iterable[str]) -> str:
+    """``what: a, b, c`` cut to a bounded length, saying how many names were left out."""
+    names = list(names)
+    text = f"{what}: {', '.join(names)}"
+    if len(text) <= _MESSAGE_CHARS:
+        return text
+    shown: list[str] = []
+    used = len(what) + 2
+    for name in names:
+        used += len(name) + 2
+        if used > _MESSAGE_CHARS - 20:
+            break
+        shown.append(name)
+    return f"{what}: {', '.join(shown)} and {len(names) - len(shown)} more"
+
+
+@dataclass
+class _Stream:
+    """Observations of one component refused in a row, consistent among themselves."""
+
+    incarnation: int | None
+    seq: int
+    t: float
+    count: int
+    since: float  # when the first of them arrived (diagnoser clock)
+
+    def continued_by(self, obs: Observation, max_jump: int) -> bool:
+        return obs.incarnation == self.incarnation and self.seq < obs.seq <= self.seq + max_jump and obs.t >= self.t
 
 
 @dataclass
@@ -66,6 +135,8 @@ class Component:
     last_evidence: float = 0.0
     last_seq: int | None = None
     last_source_t: float = 0.0
+    incarnation: int | None = None  # of the agent process whose observations are used
+    pending: "_Stream | None" = None  # the stream of observations refused since the last one used
     estimate: Estimate | None = None
     last_plugin_estimate: PluginEstimate | None = None
     error: str = ""
@@ -92,8 +163,15 @@ class DiagnosisEngine:
         self.settings = config.settings
         self.components: dict[tuple[str, str], Component] = {}
         self.agents_gone: set[str] = set()
+        self.agents_up: set[str] = set()  # a robot whose agent is up is in the fleet, components or not
         self.wall_offset = 0.0  # wall time minus monotonic time; see the module docstring
         self.refused_components = 0  # beyond max_components: counted, not tracked
+        self.refused_future = 0  # stamped more than max_clock_ahead ahead of this clock
+        self.forgotten_components = 0
+        #: named in a robot's structure: never forgotten, the robot needs them
+        self._structured = {
+            (robot, leaf) for robot, rc in config.config.robots.items() for leaf in rc.structure.leaves()
+        }
         #: the counters of forgotten components, so that totals over all
         #: components never go down (see :meth:`counter_totals`)
         self.forgotten = ComponentCounters()
@@ -108,25 +186,27 @@ class DiagnosisEngine:
         None when the observation is not used: out of order, or a new
         component beyond ``max_components``.
         """
+        ahead = obs.t - (now + self.wall_offset)
+        if ahead > self.settings.max_clock_ahead:
+            # before the component is looked up: such a stamp creates nothing
+            self.refused_future += 1
+            if worth_logging(self.refused_future):
+                log.warning(
+                    "refused an observation of %s/%s stamped %.0f s ahead of this clock (max_clock_ahead %g s; %d so far)",
+                    obs.robot, obs.component, ahead, self.settings.max_clock_ahead, self.refused_future,
+                )
+            return None
         comp = self._component(obs.robot, obs.component, now)
         if comp is None:
             return None
         c = comp.counters
         c.observations += 1
-        if comp.last_seq is not None:
-            if obs.seq <= comp.last_seq:
-                if obs.t > comp.last_source_t:
-                    # a lower sequence number with a later source time: the agent
-                    # restarted and counts from 0 again (its first samples may be lost)
-                    c.agent_restarts += 1
-                else:
-                    c.out_of_order += 1
-                    return None
-            elif obs.seq > comp.last_seq + 1:
-                c.seq_gaps += obs.seq - comp.last_seq - 1
+        if not self._in_sequence(comp, obs, now):
+            return None
         comp.intervals.append(obs.interval)
         comp.last_seq = obs.seq
         comp.last_source_t = obs.t
+        comp.incarnation = obs.incarnation
         comp.last_evidence = now
         comp.awaiting_evidence = False
         evidence = dict(obs.metrics)
@@ -185,11 +265,15 @@ class DiagnosisEngine:
         limit = self.settings.forget_after
         if not limit:
             return []
-        gone = [c for c in self.components.values() if now - c.last_evidence > limit and self._is_stale(c, now)]
+        gone = [
+            c for c in self.components.values()
+            if now - c.last_evidence > limit and self._is_stale(c, now) and (c.robot, c.name) not in self._structured
+        ]
         for comp in gone:
             with self._totals_lock:
                 del self.components[(comp.robot, comp.name)]
                 self.forgotten.add(comp.counters)
+                self.forgotten_components += 1
             log.info("forgot %s/%s: no evidence for %.0f s", comp.robot, comp.name, now - comp.last_evidence)
         return gone
 
@@ -216,8 +300,10 @@ class DiagnosisEngine:
                     if c.robot == robot:
                         c.awaiting_evidence = True
             self.agents_gone.discard(robot)
+            self.agents_up.add(robot)
         else:
             self.agents_gone.add(robot)
+            self.agents_up.discard(robot)
         return [self._publish(c, self._restamp(c, now)) for c in self.components.values() if c.robot == robot and c.estimate]
 
     def reset_baseline(self, robot: str, name: str, now: float) -> str | None:
@@ -280,6 +366,57 @@ class DiagnosisEngine:
         return estimate
 
     # ------------------------------------------------------------ helpers
+    def _in_sequence(self, comp: Component, obs: Observation, now: float) -> bool:
+        """Whether ``obs`` follows what was used of the component so far; counts why not.
+
+        A sequence number at or below the last one is out of order, unless
+        the agent restarted: another incarnation, or (from an agent that
+        sends none) a later source time. One further ahead than
+        ``max_seq_jump`` is refused too. So no single observation, forged or
+        not, can make the ones after it look old; and should one that was
+        used anyway do so (a jump within the bound, a stamp within
+        ``max_clock_ahead``), the stream refused since is taken up again
+        once it has gone on consistently for :data:`RESYNC_SAMPLES`
+        observations over :data:`RESYNC_SECONDS` with nothing used between:
+        a real agent's samples are locked out for a few seconds, never for good.
+        """
+        c = comp.counters
+        refused = ""  # the counter of the reason, if refused
+        if comp.last_seq is None:
+            pass
+        elif obs.incarnation is not None and comp.incarnation is not None and obs.incarnation != comp.incarnation:
+            c.agent_restarts += 1  # a new agent process: its seq and t say nothing about the old one's
+        elif obs.seq <= comp.last_seq:
+            # a lower sequence number with a later source time from an agent
+            # without incarnations: it restarted and counts from 0 again
+            if obs.t > comp.last_source_t and (obs.incarnation is None or comp.incarnation is None):
+                c.agent_restarts += 1
+            else:
+                refused = "out_of_order"
+        elif obs.seq - comp.last_seq > self.settings.max_seq_jump:
+            refused = "seq_jumps"
+        else:
+            c.seq_gaps += obs.seq - comp.last_seq - 1
+        if not refused:
+            comp.pending = None
+            return True
+        stream = comp.pending
+        if stream is None or not stream.continued_by(obs, self.settings.max_seq_jump):
+            comp.pending = _Stream(obs.incarnation, obs.seq, obs.t, 1, now)
+        else:
+            stream.seq, stream.t, stream.count = obs.seq, obs.t, stream.count + 1
+            if stream.count >= RESYNC_SAMPLES and now - stream.since >= RESYNC_SECONDS:
+                comp.pending = None
+                c.resyncs += 1
+                if worth_logging(c.resyncs):
+                    log.warning(
+                        "%s/%s: observations taken up again from seq %d after %d refused in a row",
+                        comp.robot, comp.name, obs.seq, stream.count - 1,
+                    )
+                return True
+        setattr(c, refused, getattr(c, refused) + 1)
+        return False
+
     def _component(self, robot: str, name: str, now: float) -> Component | None:
         key = (robot, name)
         comp = self.components.get(key)
@@ -307,7 +444,7 @@ class DiagnosisEngine:
             result = comp.rule.model.compile(comp.warm.baseline if comp.rule.model.needs_baseline else None)
             plugin = create(comp.rule.plugin, result.model, comp.rule.settings)
         except Exception as exc:  # a model that does not fit this component: ERROR, never stuck in warm-up
-            comp.error = f"model {comp.rule.model.source} could not be used: {exc}"
+            comp.error = f"model {comp.rule.model.source} could not be used: {exc}"[:500]
             log.error("%s/%s: %s", comp.robot, comp.name, comp.error)
             return False
         for name, why in result.dropped.items():
@@ -485,24 +622,43 @@ class DiagnosisEngine:
 
     # ------------------------------------------------------ recombination
     def robots(self) -> list[str]:
-        return sorted({r for r, _ in self.components} | set(self.config.config.robots))
+        """Robots with a component, named in the configuration, or whose agent is up."""
+        return sorted({r for r, _ in self.components} | set(self.config.config.robots) | self.agents_up)
 
     def robot_state(self, robot: str, now: float) -> RobotState:
-        comps = {c.name: c for c in self.components.values() if c.robot == robot}
+        return self.robot_states([robot], now)[0]
+
+    def robot_states(self, robots: Iterable[str], now: float) -> list[RobotState]:
+        """The states of ``robots``, in one pass over the components (not one per robot)."""
+        wanted = list(robots)
+        by_robot: dict[str, dict[str, Component]] = {r: {} for r in wanted}
+        for (robot, name), comp in list(self.components.items()):
+            group = by_robot.get(robot)
+            if group is not None:
+                group[name] = comp
+        return [self._robot_state(robot, by_robot[robot], now) for robot in wanted]
+
+    def _robot_state(self, robot: str, comps: dict[str, Component], now: float) -> RobotState:
         configured = self.config.config.robots.get(robot)
         structure: Gate | None = configured.structure if configured else (any_of(comps) if comps else None)
         children = {
             name: ChildState(c.estimate.p_failure, c.estimate.level) for name, c in comps.items() if c.estimate
         }
         if structure is None:
-            result_p, level, missing = 0.5, "STALE", ()
+            # its agent is up, yet no component has reported: nothing known, no failure claimed
+            result_p, level, missing = 0.0, "STALE", ()
         else:
             r = evaluate(structure, children)
             result_p, level, missing = r.p_failure, r.level, r.missing
         levels = {n: c.estimate.level for n, c in comps.items() if c.estimate}
         for m in missing:
             levels.setdefault(m, "STALE")
-        message = f"never seen: {', '.join(missing)}" if missing else ""
+        failed = {n for n, c in comps.items() if c.estimate and c.estimate.detection == "failure"}
+        stale = {n for n, lv in levels.items() if lv == "STALE"}
+        listed, omitted = _fit(levels, {n: c.estimate.p_failure for n, c in comps.items() if c.estimate}, failed | stale)
+        if omitted:
+            levels = {n: levels[n] for n in listed}
+        message = _abridged("never seen", missing) if missing else ("no component has reported yet" if not comps else "")
         return RobotState(
             robot=robot,
             t=now + self.wall_offset,
@@ -510,9 +666,10 @@ class DiagnosisEngine:
             level=level,
             detection="failure" if result_p >= 0.5 else "ok",
             components=levels,
-            failed=sorted(n for n, c in comps.items() if c.estimate and c.estimate.detection == "failure"),
-            stale=sorted([n for n, lv in levels.items() if lv == "STALE"]),
+            failed=sorted(failed.intersection(levels)),
+            stale=sorted(stale.intersection(levels)),
             message=message,
+            omitted=omitted,
         )
 
     def fleet_state(self, robot_states: Iterable[RobotState], now: float) -> FleetState:
@@ -523,12 +680,15 @@ class DiagnosisEngine:
             p, level = r.p_failure, r.level
         else:
             p, level = 0.0, "STALE"
+        robots = {n: s.level for n, s in states.items()}
+        listed, omitted = _fit(robots, {n: s.p_failure for n, s in states.items()}, set())
         return FleetState(
             t=now + self.wall_offset,
             p_failure=p,
             expected_failed=expected_failed(s.p_failure for s in states.values()),
             level=level if states else worst([]),
-            robots={n: s.level for n, s in states.items()},
+            robots={n: robots[n] for n in listed} if omitted else robots,
+            omitted=omitted,
         )
 
     # --------------------------------------------------------------- hints
