@@ -30,10 +30,11 @@ Format: one msgpack map, version 1::
       belief             the plug-in's snapshot (QBFD: {"belief": [P(state)...]})
       estimate           the last estimate of the plug-in: posterior, p_failure,
                          detection, diagnosis
-      adapted            the baseline window that keeps adapting
+      adapted            the baseline window that keeps adapting, as the last
+                         adaptation compiled the model from it
       relearn            a baseline reset's warm-up in progress, as ``warmup``
 
-``samples`` and ``adapted`` map each observation the model reads to its
+``samples`` map each observation the model learns a baseline of to its
 values, packed as little-endian float64 bytes. A component whose rule has
 changed since (another model file or text, another plug-in) comes back with
 its old model and belief, and learns a baseline for the new rule beside them
@@ -246,7 +247,8 @@ def model_digest(loaded: LoadedModel) -> str:
 
 
 def _observations(loaded: LoadedModel) -> frozenset[str]:
-    return frozenset(loaded.spec.observations) if loaded.spec is not None else frozenset()
+    """What compiling reads of a baseline: the observations with relative bins or learned rows."""
+    return frozenset(loaded.needs_baseline)
 
 
 def _samples(baseline: Baseline, names: frozenset[str]) -> dict[str, list[float]]:
@@ -258,8 +260,42 @@ def _warmup(warm: WarmUp, names: frozenset[str], now: float) -> dict[str, Any]:
     return {"elapsed": None if warm.started is None else max(0.0, now - warm.started), "samples": _samples(warm.baseline, names)}
 
 
-def capture(engine: DiagnosisEngine, now: float) -> list[dict[str, Any]]:
-    """Copies of what a state file keeps of every component (on the event loop; cheap)."""
+class CaptureCache:
+    """What changes seldom, kept between captures: each model as a dict, each window packed.
+
+    A component's compiled model changes at an adaptation (every
+    ``adapt_every`` s) and its window is saved as that adaptation used it,
+    so a capture costs their conversion only once per adaptation, not on
+    every save.
+    """
+
+    def __init__(self) -> None:
+        self.models: dict[tuple[str, str], tuple[CompiledModel, dict[str, Any]]] = {}
+        self.windows: dict[tuple[str, str], tuple[float, dict[str, bytes]]] = {}
+
+    def model(self, key: tuple[str, str], model: CompiledModel) -> dict[str, Any]:
+        known = self.models.get(key)
+        if known is None or known[0] is not model:
+            known = self.models[key] = (model, model.to_dict())
+        return known[1]
+
+    def window(self, key: tuple[str, str], comp: Component, names: frozenset[str]) -> dict[str, bytes]:
+        known = self.windows.get(key)
+        if known is None or known[0] != comp.last_adapt:
+            assert comp.adapted is not None
+            known = self.windows[key] = (comp.last_adapt, {n: _pack(v) for n, v in _samples(comp.adapted, names).items()})
+        return known[1]
+
+    def keep_only(self, keys: set[tuple[str, str]]) -> None:
+        for table in (self.models, self.windows):
+            for key in [k for k in table if k not in keys]:
+                del table[key]
+
+
+def capture(engine: DiagnosisEngine, now: float, cache: CaptureCache | None = None) -> list[dict[str, Any]]:
+    """Copies of what a state file keeps of every component (on the event loop; cheap with a ``cache``)."""
+    cache = cache or CaptureCache()
+    cache.keep_only(set(engine.components))
     out = []
     for comp in list(engine.components.values()):
         rule = comp.rule
@@ -288,8 +324,9 @@ def capture(engine: DiagnosisEngine, now: float) -> list[dict[str, Any]]:
                 entry["warmup"] = {"elapsed": None, "samples": {}}
                 out.append(entry)
                 continue
+            key = (comp.robot, comp.name)
             entry["plugin"] = comp.plugin.name
-            entry["model"] = comp.plugin.model.to_dict()
+            entry["model"] = cache.model(key, comp.plugin.model)
             est = comp.last_plugin_estimate
             if est is not None:
                 entry["estimate"] = {
@@ -299,7 +336,7 @@ def capture(engine: DiagnosisEngine, now: float) -> list[dict[str, Any]]:
                     "diagnosis": est.diagnosis,
                 }
             if comp.adapted is not None:
-                entry["adapted"] = {"samples": _samples(comp.adapted, names)}
+                entry["adapted"] = {"samples": cache.window(key, comp, names)}
             if comp.relearn is not None:
                 entry["relearn"] = _warmup(comp.relearn, names, now)
         out.append(entry)
@@ -309,7 +346,7 @@ def capture(engine: DiagnosisEngine, now: float) -> list[dict[str, Any]]:
 def encode(components: list[dict[str, Any]], written: float) -> bytes:
     """The file's bytes from :func:`capture` (off the event loop: the packing is the costly part)."""
     for entry in components:
-        for part in ("warmup", "adapted", "relearn"):
+        for part in ("warmup", "relearn"):  # the adapted window comes packed already
             if entry.get(part):
                 entry[part]["samples"] = {n: _pack(v) for n, v in entry[part]["samples"].items()}
     return msgpack.packb(
@@ -365,13 +402,17 @@ def _install(engine: DiagnosisEngine, comp: Component, s: ComponentState, now: f
         )
 
 
-def restore(engine: DiagnosisEngine, state: StateFile, now: float, wall: float) -> list[Estimate]:
+def restore(
+    engine: DiagnosisEngine, state: StateFile, now: float, wall: float, cache: CaptureCache | None = None
+) -> list[Estimate]:
     """Put the saved components back into a fresh engine; returns their estimates, to publish at once.
 
     Ages are counted back from ``now``, the time the diagnoser was down
     included, so staleness goes on where it was; that time is not predicted
     over (the engine bounds a step without evidence), and does not count as
     warm-up. A component that does not fit is logged and starts fresh.
+    ``cache`` gets the models and windows as read, so that the first save
+    after a start does not convert them all again.
     """
     down = max(0.0, wall - state.written)
     out = []
@@ -396,5 +437,9 @@ def restore(engine: DiagnosisEngine, state: StateFile, now: float, wall: float) 
             comp.last_evidence = now - (s.evidence_age + down)
         comp.last_step = now - (s.step_age + down)
         comp.last_adapt = now - (s.adapt_age + down)
+        if cache is not None and comp.plugin is not None and s.model is not None:
+            cache.models[(s.robot, s.component)] = (comp.plugin.model, s.model)
+            if comp.adapted is not None and s.adapted is not None:
+                cache.windows[(s.robot, s.component)] = (comp.last_adapt, dict(s.adapted.samples))
         out.append(engine._publish(comp, engine._restamp(comp, now)))
     return out

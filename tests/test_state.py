@@ -84,7 +84,7 @@ def test_the_file_is_versioned_msgpack_written_atomically(tmp_path):
     planner = next(c for c in data["components"] if c["component"] == "planner")
     assert planner["model"]["format"] == "qbfd-compiled/1" and len(planner["belief"]["belief"]) == 5
     assert planner["estimate"]["diagnosis"] == "deadlock" and planner["last_seq"] == 14
-    assert set(planner["adapted"]["samples"]) <= set(engine.components[("r1", "planner")].rule.model.spec.observations)
+    assert set(planner["adapted"]["samples"]) <= set(engine.components[("r1", "planner")].rule.model.needs_baseline)
     assert os.listdir(tmp_path) == [state.FILE_NAME]
     assert path.stat().st_mode & 0o777 == 0o600
 
