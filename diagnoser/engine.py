@@ -370,8 +370,8 @@ class DiagnosisEngine:
         """Whether ``obs`` follows what was used of the component so far; counts why not.
 
         A sequence number at or below the last one is out of order, unless
-        the agent restarted: another incarnation, or (from an agent that
-        sends none) a later source time. One further ahead than
+        the agent restarted: another incarnation, or (from agents that send
+        none, before and now) a later source time. One further ahead than
         ``max_seq_jump`` is refused too. So no single observation, forged or
         not, can make the ones after it look old; and should one that was
         used anyway do so (a jump within the bound, a stamp within
@@ -384,12 +384,12 @@ class DiagnosisEngine:
         refused = ""  # the counter of the reason, if refused
         if comp.last_seq is None:
             pass
-        elif obs.incarnation is not None and comp.incarnation is not None and obs.incarnation != comp.incarnation:
+        elif obs.incarnation is not None and obs.incarnation != comp.incarnation:
             c.agent_restarts += 1  # a new agent process: its seq and t say nothing about the old one's
         elif obs.seq <= comp.last_seq:
             # a lower sequence number with a later source time from an agent
             # without incarnations: it restarted and counts from 0 again
-            if obs.t > comp.last_source_t and (obs.incarnation is None or comp.incarnation is None):
+            if obs.t > comp.last_source_t and obs.incarnation is None and comp.incarnation is None:
                 c.agent_restarts += 1
             else:
                 refused = "out_of_order"

@@ -131,7 +131,11 @@ def test_a_restarted_agent_is_recognised_at_once_by_its_incarnation():
     one = Agent(same, incarnation=9)
     one.send(10)
     assert same.observe(obs(0, one.t + 1, incarnation=9), one.t + 1) is None
-    assert counters(same).out_of_order == 1 and counters(same).agent_restarts == 0
+    # nor one without an incarnation, once the component's agent sends them
+    assert same.observe(obs(0, one.t + 2, incarnation=None), one.t + 2) is None
+    assert counters(same).out_of_order == 2 and counters(same).agent_restarts == 0
+    # an agent that starts sending incarnations is a restart
+    assert Agent(legacy, component="cam", incarnation=5, t=old.t + 60).send()[0] is not None
 
 
 def test_random_forgeries_never_keep_a_real_component_from_its_estimates():
