@@ -18,9 +18,10 @@ Format: one msgpack map, version 1::
       plugin, plugin_settings, model_source, model_digest
                          the rule it ran under: plug-in, its settings, model
                          file or built-in name, sha256 of the model's text
-      last_seq, last_source_t, intervals
-                         the last sequence number and source time (order
-                         checks), the agent's recent sampling intervals (staleness)
+      last_seq, last_source_t, incarnation, intervals
+                         the last sequence number, source time and agent
+                         incarnation used (order checks), the agent's recent
+                         sampling intervals (staleness)
       evidence_age, step_age, adapt_age
                          seconds before ``written`` of its last evidence (null:
                          none yet), last filter step and last adaptation
@@ -142,6 +143,7 @@ class ComponentState(_Strict):
     model_digest: str
     last_seq: int | None = None
     last_source_t: float = 0.0
+    incarnation: int | None = None
     intervals: list[float] = Field(default_factory=list, max_length=20)
     evidence_age: Seconds | None = Field(default=None, ge=0)
     step_age: Seconds = Field(default=0.0, ge=0)
@@ -309,6 +311,7 @@ def capture(engine: DiagnosisEngine, now: float, cache: CaptureCache | None = No
             "model_digest": model_digest(rule.model),
             "last_seq": comp.last_seq,
             "last_source_t": comp.last_source_t,
+            "incarnation": comp.incarnation,
             "intervals": list(comp.intervals),
             "evidence_age": max(0.0, now - comp.last_evidence) if comp.last_evidence else None,
             "step_age": max(0.0, now - comp.last_step),
@@ -432,6 +435,7 @@ def restore(
             continue
         comp.last_seq = s.last_seq
         comp.last_source_t = s.last_source_t
+        comp.incarnation = s.incarnation
         comp.intervals.extend(s.intervals)
         if s.evidence_age is not None:
             comp.last_evidence = now - (s.evidence_age + down)

@@ -64,6 +64,24 @@ def test_a_restored_engine_goes_on_where_it_stopped(tmp_path):
     assert fresh.observe(obs(seq - 3, now, component="cam", **NORMAL), now) is None
 
 
+def test_the_agent_incarnation_is_kept(tmp_path):
+    """An old observation of the same agent process, replayed after a restart, is out of order, not a new agent."""
+    engine = DiagnosisEngine(config())
+    t = 1000.0
+    def incarnated(seq, at):
+        return obs(seq, at, **NORMAL).model_copy(update={"incarnation": 77})
+
+    for seq in range(12):
+        engine.observe(incarnated(seq, t), t)
+        t += 1.0
+    fresh = DiagnosisEngine(config())
+    state.restore(fresh, state.load(saved(engine, t, tmp_path)), now=2000.0, wall=WALL)
+    assert fresh.observe(incarnated(5, 2000.0), 2000.0) is None
+    cam = fresh.components[("r1", "planner")]
+    assert cam.counters.out_of_order == 1 and cam.counters.agent_restarts == 0
+    assert fresh.observe(incarnated(12, 2001.0), 2001.0).level == "OK"
+
+
 def test_the_time_it_was_down_keeps_staleness_going_and_is_not_predicted_over(tmp_path):
     """Restored after a long stop, a failing component is STALE with its last diagnosis and p_failure."""
     engine, t, _ = failing_engine()
