@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import secrets
 import selectors
 import signal
 import socket
@@ -196,6 +197,8 @@ class Agent:
         self._procfs = procfs or Procfs()
         self._monotonic = monotonic
         self._wall = wall
+        #: sent with every observation: the diagnoser tells this process's seq and t from a previous one's by it
+        self.incarnation = secrets.randbits(63)
         self._selector = selectors.DefaultSelector()
         self._wake_reader, self._wake_writer = socket.socketpair()
         self._wake_reader.setblocking(False)
@@ -363,6 +366,7 @@ class Agent:
                 interval=now - component.last_sample,
                 alive=alive,
                 metrics=metrics,
+                incarnation=self.incarnation,
             )
             assert component.publisher is not None
             payload = encode(observation)

@@ -107,6 +107,8 @@ class DiagnoserCollector(Collector):
             ("key_mismatch", c.mismatched_keys),
             ("out_of_order", totals.out_of_order),
             ("too_many_components", engine.refused_components),
+            ("future_time", engine.refused_future),
+            ("seq_jump", totals.seq_jumps),
         ):
             refused.add_metric([reason], count)
         yield refused
@@ -114,12 +116,27 @@ class DiagnoserCollector(Collector):
             "qbfd_observation_seq_gaps", "observations lost between agents and the diagnoser (jumps of seq)",
             value=totals.seq_gaps,
         )
+        yield CounterMetricFamily(
+            "qbfd_observation_resyncs", "streams of observations taken up again after being refused for a while",
+            value=totals.resyncs,
+        )
+        yield CounterMetricFamily(
+            "qbfd_agent_restarts", "agents recognised as restarted (another incarnation, or seq back with a later time)",
+            value=totals.agent_restarts,
+        )
         yield CounterMetricFamily("qbfd_plugin_errors", "plug-in steps that raised or returned an invalid estimate", value=totals.plugin_errors)
         yield CounterMetricFamily("qbfd_estimates_published", "estimates put on zenoh", value=c.estimates_published)
         yield CounterMetricFamily("qbfd_queries", "zenoh queries answered", value=c.queries)
+        yield CounterMetricFamily(
+            "qbfd_publish_errors", "publications that failed (each on its own: the others go on)", value=c.publish_errors
+        )
         yield GaugeMetricFamily("qbfd_queue_depth", "samples waiting between zenoh's threads and the loop", value=len(service._queue))
         yield CounterMetricFamily("qbfd_queue_dropped", "samples dropped because the queue was full", value=c.dropped_queue_full)
         yield GaugeMetricFamily("qbfd_components", "components tracked", value=len(engine.components))
+        yield CounterMetricFamily(
+            "qbfd_components_forgotten", "components forgotten after forget_after s without evidence",
+            value=engine.forgotten_components,
+        )
 
 
 class LoopLagProbe:

@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import signal
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -30,6 +32,7 @@ import zenoh
 
 from qbfd.common import keys
 from qbfd.common.errors import DecodeError, InvalidNameError
+from qbfd.common.logs import RateLimitedLog
 from qbfd.common.schema import Estimate, FleetState, RobotState, decode_observation_fast, encode
 from qbfd.diagnoser.config import LoadedConfig
 from qbfd.diagnoser.engine import DiagnosisEngine
@@ -38,6 +41,11 @@ if TYPE_CHECKING:
     from qbfd.common.metrics import MetricsServer
 
 log = logging.getLogger("qbfd.diagnoser")
+
+#: A stop request ends the process within this long, under any load (see _ShutdownDeadline).
+SHUTDOWN_SECONDS = 1.5
+#: At most this long undeclaring publishers when stopping; the session's close takes the rest.
+UNDECLARE_SECONDS = 0.3
 
 
 @dataclass
@@ -49,6 +57,7 @@ class ServiceCounters:
     mismatched_keys: int = 0  # payload names another robot/component than its key
     estimates_published: int = 0
     queries: int = 0
+    publish_errors: int = 0  # publications that raised: each is isolated from the others
 
 
 class DiagnoserService:
@@ -81,6 +90,12 @@ class DiagnoserService:
         self._history: dict[str, deque[bytes]] = {}
         self._levels: dict[tuple[str, str], tuple[str, str]] = {}
         self._dirty_states = True
+        #: robots whose components changed since their state was last computed
+        self._dirty_robots: set[str] = set()
+        self._robot_states: dict[str, RobotState] = {}  # the last computed, re-stamped while nothing changes
+        self._p_failures: dict[tuple[str, str], float] = {}
+        #: errors of periodic tasks, of publications and of handling messages, logged rate-limited
+        self._errors = RateLimitedLog(log)
         #: the robot and fleet states last published, read by the metrics endpoint's thread
         self.states: tuple[tuple[RobotState, ...], FleetState] | None = None
         self._stop: asyncio.Event | None = None
@@ -149,24 +164,55 @@ class DiagnoserService:
         if past is None:
             past = self._history[key] = deque(maxlen=self.settings.history)
         past.append(payload)
-        self._put(key, payload)
+        self._publish(key, payload)
         self.counters.estimates_published += 1
+        ids = (est.robot, est.component)
         marker = (est.level, est.detection)
-        if self._levels.get((est.robot, est.component)) != marker:
-            self._levels[(est.robot, est.component)] = marker
+        if self._levels.get(ids) != marker:
+            self._levels[ids] = marker
             self._dirty_states = True
+            self._dirty_robots.add(est.robot)
+        elif self._p_failures.get(ids) != est.p_failure:
+            self._dirty_robots.add(est.robot)
+        self._p_failures[ids] = est.p_failure
+
+    def _publish(self, key: str, payload: bytes) -> bool:
+        """Put one message; one that fails is counted and logged (rate-limited), never stops the others."""
+        try:
+            self._put(key, payload)
+            return True
+        except Exception:
+            self.counters.publish_errors += 1
+            self._errors("publish", "publishing on %s failed (%d publications failed so far)",
+                         key, self.counters.publish_errors)
+            return False
 
     def _emit_states(self, now: float) -> tuple[list[RobotState], FleetState]:
-        robot_states = [self.engine.robot_state(r, now) for r in self.engine.robots()]
-        for rs in robot_states:
-            key = keys.state_key(rs.robot)
-            payload = encode(rs)
+        """Publish every robot's state and the fleet's; recombined only for robots whose components changed."""
+        robots = self.engine.robots()
+        cached = self._robot_states
+        changed = [r for r in robots if r in self._dirty_robots or r not in cached]
+        self._dirty_robots.clear()
+        fresh = {rs.robot: rs for rs in self.engine.robot_states(changed, now)}
+        t = now + self.engine.wall_offset
+        robot_states = []
+        for robot in robots:
+            rs = fresh.get(robot) or cached[robot].model_copy(update={"t": t})
+            robot_states.append(rs)
+            key = keys.state_key(robot)
+            try:
+                payload = encode(rs)
+            except ValueError:  # over the message limit: the engine bounds what it lists, so a bug; the others go on
+                self.counters.publish_errors += 1
+                self._errors("encode state", "state of %s not published", robot)
+                continue
             self._latest[key] = payload
-            self._put(key, payload)
+            self._publish(key, payload)
+        self._robot_states = {rs.robot: rs for rs in robot_states}
         fleet = self.engine.fleet_state(robot_states, now)
         payload = encode(fleet)
         self._latest[keys.FLEET_KEY] = payload
-        self._put(keys.FLEET_KEY, payload)
+        self._publish(keys.FLEET_KEY, payload)
         self._dirty_states = False
         self.states = (tuple(robot_states), fleet)  # one assignment: a reader sees the old pair or the new
         return robot_states, fleet
@@ -182,6 +228,8 @@ class DiagnoserService:
             self._latest.pop(key, None)
             self._history.pop(key, None)
             self._levels.pop((comp.robot, comp.name), None)
+            self._p_failures.pop((comp.robot, comp.name), None)
+            self._dirty_robots.add(comp.robot)
             drop = [key, keys.hint_key(comp.robot, comp.name)]
             if comp.robot not in robots:
                 self._latest.pop(keys.state_key(comp.robot), None)
@@ -189,7 +237,10 @@ class DiagnoserService:
             for k in drop:
                 pub = self._publishers.pop(k, None)
                 if pub is not None:
-                    pub.undeclare()
+                    try:
+                        pub.undeclare()
+                    except Exception:
+                        self._errors("undeclare", "undeclaring the publisher of %s failed", k)
         self._dirty_states = True
 
     def _handle(self, kind: str, key: str, payload: bytes, now: float) -> None:
@@ -236,7 +287,7 @@ class DiagnoserService:
                 try:
                     self._handle(kind, key, payload, self.clock())
                 except Exception:  # one bad message never kills the service
-                    log.exception("while handling %s on %s", kind, key)
+                    self._errors("handle", "while handling %s on %.200s", kind, key)
                 handled += 1
                 if handled % 2000 == 0:
                     await asyncio.sleep(0)  # let the ticker and shutdown run during a flood
@@ -244,7 +295,7 @@ class DiagnoserService:
                 try:
                     self._emit_states(self.clock())
                 except Exception:  # recombination trouble must not stop the intake
-                    log.exception("while publishing robot and fleet states")
+                    self._errors("states", "while publishing robot and fleet states")
 
     def _log_counters(self) -> None:
         c = self.counters
@@ -273,18 +324,35 @@ class DiagnoserService:
             now = self.clock()
             # follow steps of the wall clock in the stamps only, never in elapsed time
             self.engine.wall_offset = self.wall() - now
-            try:
-                self._forget(now)
-                for est in self.engine.tick(now):
-                    self._emit_estimate(est)
-                self._emit_states(now)
-                for hint in self.engine.hints(now):
-                    self._put(keys.hint_key(hint.robot, hint.component), encode(hint))
-                if now >= next_report:
-                    next_report = now + 60.0
+            # each part on its own: one that fails neither stops the others nor floods the log
+            for what, part in (
+                ("forget", self._forget),
+                ("tick", self._tick_estimates),
+                ("states", self._emit_states),
+                ("hints", self._emit_hints),
+            ):
+                try:
+                    part(now)
+                except Exception:
+                    self._errors(what, "during the periodic step (%s)", what)
+            if now >= next_report:
+                next_report = now + 60.0
+                try:
                     self._log_counters()
+                except Exception:
+                    self._errors("counters", "while logging the counters")
+
+    def _tick_estimates(self, now: float) -> None:
+        for est in self.engine.tick(now):
+            try:
+                self._emit_estimate(est)
             except Exception:
-                log.exception("during the periodic step")
+                self.counters.publish_errors += 1
+                self._errors("estimate", "estimate of %s/%s not published", est.robot, est.component)
+
+    def _emit_hints(self, now: float) -> None:
+        for hint in self.engine.hints(now):
+            self._publish(keys.hint_key(hint.robot, hint.component), encode(hint))
 
     def stop(self) -> None:
         if self._stop is not None and self._loop is not None:
@@ -319,11 +387,46 @@ class DiagnoserService:
                     d.undeclare()
                 except Exception:
                     pass
-            for p in self._publishers.values():
+            # the session's close drops what is left: bounded, so that stopping stays quick with many keys
+            budget = time.monotonic() + UNDECLARE_SECONDS
+            for p in list(self._publishers.values()):
+                if time.monotonic() > budget:
+                    break
                 try:
                     p.undeclare()
                 except Exception:
                     pass
+
+
+class _ShutdownDeadline:
+    """A stop request that is kept within :data:`SHUTDOWN_SECONDS`, whatever the load.
+
+    The first SIGINT/SIGTERM asks the service to stop, and starts a timer
+    that ends the process when stopping takes longer (a tick over very many
+    components, or closing the session, may); a second signal ends it at once.
+    """
+
+    def __init__(self, stop: Callable[[], None]) -> None:
+        self._stop = stop
+        self._timer: threading.Timer | None = None
+
+    def request(self, signum: int, _frame: object = None) -> None:
+        if self._timer is not None:
+            self._exit(f"second {signal.Signals(signum).name}")
+        self._timer = threading.Timer(SHUTDOWN_SECONDS, self._exit, args=(f"{SHUTDOWN_SECONDS:g} s after the stop request",))
+        self._timer.daemon = True
+        self._timer.start()
+        self._stop()
+
+    @staticmethod
+    def _exit(why: str) -> None:
+        log.warning("still stopping %s: exiting now", why)
+        for handler in logging.getLogger().handlers:
+            try:
+                handler.flush()
+            except Exception:
+                pass
+        os._exit(0)
 
 
 def run_forever(session: zenoh.Session, config: LoadedConfig, metrics: MetricsServer | None = None) -> None:
@@ -331,9 +434,12 @@ def run_forever(session: zenoh.Session, config: LoadedConfig, metrics: MetricsSe
 
     async def main() -> None:
         service = DiagnoserService(session, config)
-        loop = asyncio.get_running_loop()
+        deadline = _ShutdownDeadline(service.stop)
         for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, service.stop)
+            # signal.signal, not the loop's handler: its Python handler runs between two
+            # bytecodes of whatever is running, so the deadline starts even while the
+            # loop is busy with a flood
+            signal.signal(sig, deadline.request)
         if metrics is None:
             await service.run()
             return

@@ -186,7 +186,8 @@ def test_diagnoser_exposition_matches_what_it_publishes_and_forgets_with_the_eng
         received = 12 * 3 + 1 + 4
         assert samples[("qbfd_observations_received_total", ())] == received
         refused = {dict(k)["reason"]: v for k, v in series(samples, "qbfd_observations_refused_total").items()}
-        assert refused == {"undecodable": 1, "key_mismatch": 1, "bad_key": 1, "out_of_order": 1, "too_many_components": 0}
+        assert refused == {"undecodable": 1, "key_mismatch": 1, "bad_key": 1, "out_of_order": 1, "too_many_components": 0,
+                           "future_time": 0, "seq_jump": 0}
         assert samples[("qbfd_observation_seq_gaps_total", ())] == 4
         # the first 2 of each component only go into its baseline; the 3rd completes it and, like every
         # later one, reaches a plug-in step

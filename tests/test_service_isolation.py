@@ -1,0 +1,189 @@
+"""The diagnoser service's own isolation, with a session double that records puts (no router, no network):
+one failing publication or periodic task never stops the others, errors are logged rate-limited, and robot
+states are recombined only for robots whose components changed."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+
+import pytest
+
+from qbfd.common import keys
+from qbfd.common.logs import RateLimitedLog
+from qbfd.common.schema import MAX_MESSAGE_BYTES, Observation, decode_fleet_state, decode_robot_state, encode
+from qbfd.diagnoser.config import load_config
+from qbfd.diagnoser.service import DiagnoserService
+
+NORMAL = {"cpu": 20.0, "memory": 30e6, "threads": 4.0, "msg_rate": 10.0, "console_rate": 2.0}
+
+
+class Publisher:
+    def __init__(self, session, key):
+        self.session, self.key = session, key
+
+    def put(self, payload):
+        if self.key in self.session.broken:
+            raise RuntimeError(f"put on {self.key} failed")
+        self.session.puts.append((self.key, payload))
+
+    def undeclare(self):
+        pass
+
+
+class Session:
+    """What the service asks of a zenoh session to publish: declare_publisher and put; some keys fail."""
+
+    def __init__(self, broken=()):
+        self.broken = set(broken)
+        self.puts: list[tuple[str, bytes]] = []
+
+    def declare_publisher(self, key, **_options):
+        return Publisher(self, key)
+
+    def keys_put(self):
+        return {k for k, _ in self.puts}
+
+
+def service_with(session, clock, **overrides):
+    config = load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1, "stale_after": 30.0, **overrides})
+    return DiagnoserService(session, config, clock=lambda: clock[0], wall=lambda: clock[0])
+
+
+def feed(service, robot, component, seq, now):
+    obs = Observation(robot=robot, component=component, seq=seq, t=now, interval=1.0, alive=True, metrics=NORMAL)
+    service._handle("obs", keys.obs_key(robot, component), encode(obs), now)
+
+
+def test_a_failing_publication_stops_none_of_the_others_and_is_logged_rate_limited(caplog):
+    """r1's state cannot be put: r2's state, the fleet and every estimate still are; each failure is counted,
+    only the first few are logged."""
+    session = Session(broken={keys.state_key("r1")})
+    clock = [1000.0]
+    service = service_with(session, clock)
+    caplog.set_level(logging.ERROR, logger="qbfd.diagnoser")
+    for step in range(50):
+        clock[0] += 1.0
+        session.puts.clear()
+        for robot in ("r1", "r2"):
+            feed(service, robot, "a", step, clock[0])
+        service._emit_states(clock[0])
+        assert {keys.state_key("r2"), keys.FLEET_KEY, keys.estimate_key("r1", "a")} <= session.keys_put()
+    assert service.counters.publish_errors == 50
+    assert decode_fleet_state(service._latest[keys.FLEET_KEY]).robots.keys() == {"r1", "r2"}
+    assert 1 <= len([r for r in caplog.records if "publishing on" in r.getMessage()]) <= 3
+
+
+def test_a_failing_periodic_part_leaves_the_others_running(caplog):
+    """Hints raising on every tick: estimates and states are still published each slice, the error logged rate-limited."""
+    session = Session()
+    clock = [1000.0]
+    service = service_with(session, clock, slice=0.02)
+    feed(service, "r1", "a", 0, clock[0])
+    calls = []
+
+    def broken_hints(now):
+        calls.append(now)
+        raise RuntimeError("hints broke")
+
+    service.engine.hints = broken_hints
+    caplog.set_level(logging.ERROR, logger="qbfd.diagnoser")
+
+    async def run():
+        service._loop = asyncio.get_running_loop()
+        service._stop = asyncio.Event()
+        task = asyncio.create_task(service._tick())
+        deadline = time.monotonic() + 10.0
+        while len(calls) < 20 and time.monotonic() < deadline:
+            clock[0] += 0.02
+            await asyncio.sleep(0.01)  # the ticker's period is what the test waits on, the deadline decides
+        service._stop.set()
+        await task
+
+    session.puts.clear()
+    asyncio.run(run())
+    assert len(calls) >= 20
+    states = [k for k, _ in session.puts if k == keys.state_key("r1")]
+    assert len(states) >= len(calls) - 1
+    assert 1 <= len([r for r in caplog.records if "(hints)" in r.getMessage()]) <= 3
+
+
+def test_only_robots_whose_components_changed_are_recombined():
+    """After a first full pass, a new estimate of r2's component recombines r2 alone; r1's state is re-stamped."""
+    session = Session()
+    clock = [1000.0]
+    service = service_with(session, clock)
+    for i in range(3):
+        for robot in ("r1", "r2", "r3"):
+            feed(service, robot, f"c{i}", 0, clock[0])
+    service._emit_states(clock[0])
+    asked = []
+    original = service.engine.robot_states
+    service.engine.robot_states = lambda robots, now: asked.append(list(robots)) or original(robots, now)
+    clock[0] += 1.0
+    feed(service, "r2", "c1", 1, clock[0])
+    states, _ = service._emit_states(clock[0])
+    assert asked == [["r2"]]
+    assert [s.robot for s in states] == ["r1", "r2", "r3"] and all(s.t == clock[0] for s in states)
+    assert decode_robot_state(service._latest[keys.state_key("r1")]).t == clock[0]
+
+
+def test_every_message_fits_with_thousands_of_long_names():
+    """3,000 components with 64-character names on one robot: every estimate, the state and the fleet are put,
+    each within MAX_MESSAGE_BYTES, and none failed."""
+    session = Session()
+    clock = [1000.0]
+    service = service_with(session, clock)
+    for i in range(3000):
+        feed(service, "r1", f"c{i}".ljust(64, "x"), 0, clock[0])
+    service._emit_states(clock[0])
+    assert service.counters.publish_errors == 0
+    assert max(len(p) for _, p in session.puts) <= MAX_MESSAGE_BYTES
+    state = decode_robot_state(service._latest[keys.state_key("r1")])
+    assert state.omitted > 0 and len(state.components) + state.omitted == 3000
+
+
+def test_rate_limited_log_logs_the_first_then_one_per_period_with_the_count_left_out(caplog):
+    """first=3, period 10 s: 3 lines, then one per 10 s saying how many were not logged."""
+    clock = [0.0]
+    logger = logging.getLogger("qbfd.test.ratelimit")
+    limited = RateLimitedLog(logger, period=10.0, first=3, clock=lambda: clock[0])
+    caplog.set_level(logging.ERROR, logger="qbfd.test.ratelimit")
+    logged = []
+    for i in range(100):
+        clock[0] = i * 0.5  # 50 s
+        logged.append(limited("tick", "tick failed %d", i, exc_info=False))
+    assert sum(logged) == 3 + 4  # at 1.0 s (the third), then 11, 21, 31 and 41 s
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines[:3] == ["tick failed 0", "tick failed 1", "tick failed 2"]
+    assert lines[3] == "tick failed 22 (19 more like it not logged in the last 10 s)"
+    assert limited("other", "another kind", exc_info=False)  # kinds are limited apart
+    assert limited.counts["tick"] == 100
+
+
+@pytest.mark.parametrize("failing", ["estimate", "state"])
+def test_an_unencodable_message_is_isolated(failing, monkeypatch):
+    """An encode that raises for one message (as an oversized one would) loses only that message."""
+    session = Session()
+    clock = [1000.0]
+    service = service_with(session, clock)
+    import qbfd.diagnoser.service as service_module
+
+    real = service_module.encode
+
+    def encode_or_fail(message):
+        bad = getattr(message, "robot", None) == "r1" and (
+            (failing == "estimate" and hasattr(message, "posterior")) or (failing == "state" and hasattr(message, "failed")))
+        if bad:
+            raise ValueError("encodes to 70000 bytes, more than MAX_MESSAGE_BYTES")
+        return real(message)
+
+    monkeypatch.setattr(service_module, "encode", encode_or_fail)
+    for robot in ("r1", "r2"):
+        try:
+            feed(service, robot, "a", 0, clock[0])
+        except ValueError:
+            assert failing == "estimate" and robot == "r1"  # the drain loop catches and logs it
+    service._emit_states(clock[0])
+    assert {keys.estimate_key("r2", "a"), keys.state_key("r2"), keys.FLEET_KEY} <= session.keys_put()
