@@ -29,6 +29,7 @@ demo: $(STAMP)
 # speed, as ratios against a baseline measured side by side in the same run
 bench: $(STAMP)
 	$(PY) -m qbfd.bench.diagnoser
+	$(PY) -m qbfd.bench.recombination
 	$(PY) -m qbfd.agent.bench
 
 clean:
