@@ -416,7 +416,10 @@ class _ShutdownDeadline:
         self._timer = threading.Timer(SHUTDOWN_SECONDS, self._exit, args=(f"{SHUTDOWN_SECONDS:g} s after the stop request",))
         self._timer.daemon = True
         self._timer.start()
-        self._stop()
+        try:
+            self._stop()
+        except RuntimeError:  # the loop has already closed: the process is on its way out
+            pass
 
     @staticmethod
     def _exit(why: str) -> None:

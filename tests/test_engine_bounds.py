@@ -7,6 +7,7 @@ import random
 
 import pytest
 
+from qbfd.common.errors import ConfigError
 from qbfd.common.schema import MAX_MESSAGE_BYTES, Observation, encode
 from qbfd.diagnoser.config import load_config
 from qbfd.diagnoser.engine import RESYNC_SAMPLES, RESYNC_SECONDS, DiagnosisEngine
@@ -224,3 +225,16 @@ def test_the_never_seen_message_and_the_fleet_stay_bounded(tmp_path):
     assert len(encode(fleet)) <= MAX_MESSAGE_BYTES and fleet.omitted > 0
     assert len(fleet.robots) + fleet.omitted == 3000
     assert fleet.expected_failed == pytest.approx(sum(s.p_failure for s in states))
+
+
+@pytest.mark.parametrize("robots, problem", [
+    ('[robots.".."]\nstructure = { gate = "any", children = ["a"] }\n', "robot name '..' is refused"),
+    (f'[robots.r1]\nstructure = {{ gate = "any", children = ["{"c" * 65}"] }}\n', "65 characters long"),
+    ('[fleet]\nstructure = { gate = "any", children = ["r1", "."] }\n', "robot name '.' is refused"),
+])
+def test_names_in_a_structure_follow_the_rules_of_keys(tmp_path, robots, problem):
+    """A configuration naming a robot or component no key could carry stops start-up, naming it."""
+    config = tmp_path / "diagnoser.toml"
+    config.write_text(robots)
+    with pytest.raises(ConfigError, match=problem):
+        load_config(config)
