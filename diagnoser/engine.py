@@ -59,6 +59,8 @@ class ComponentCounters:
 #: A refused stream is taken up again after this many observations in a row, over at least this long.
 RESYNC_SAMPLES = 3
 RESYNC_SECONDS = 1.0
+#: Forgotten components named one by one in the log, per call of forget().
+_FORGET_LOGGED = 10
 
 #: What the fixed fields of a robot or fleet state take at most, message
 #: included (:func:`_abridged`); the rest of a message is for its listing.
@@ -269,12 +271,15 @@ class DiagnosisEngine:
             c for c in self.components.values()
             if now - c.last_evidence > limit and self._is_stale(c, now) and (c.robot, c.name) not in self._structured
         ]
-        for comp in gone:
+        for i, comp in enumerate(gone):
             with self._totals_lock:
                 del self.components[(comp.robot, comp.name)]
                 self.forgotten.add(comp.counters)
                 self.forgotten_components += 1
-            log.info("forgot %s/%s: no evidence for %.0f s", comp.robot, comp.name, now - comp.last_evidence)
+            if i < _FORGET_LOGGED:
+                log.info("forgot %s/%s: no evidence for %.0f s", comp.robot, comp.name, now - comp.last_evidence)
+        if len(gone) > _FORGET_LOGGED:  # thousands of invented names go at once: one line, not thousands
+            log.info("forgot %d more components without evidence for over %.0f s", len(gone) - _FORGET_LOGGED, limit)
         return gone
 
     def counter_totals(self) -> ComponentCounters:

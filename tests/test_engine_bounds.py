@@ -238,3 +238,14 @@ def test_names_in_a_structure_follow_the_rules_of_keys(tmp_path, robots, problem
     config.write_text(robots)
     with pytest.raises(ConfigError, match=problem):
         load_config(config)
+
+
+def test_thousands_forgotten_at_once_take_a_few_log_lines(caplog):
+    """3,000 invented components forgotten in one call: ten named, one line for the rest."""
+    engine = engine_for(forget_after=60.0)
+    for i in range(3000):
+        engine.observe(obs(0, T0, component=f"ghost{i}"), T0)
+    with caplog.at_level("INFO", logger="qbfd.diagnoser"):
+        assert len(engine.forget(T0 + 61.0)) == 3000
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 11 and lines[-1] == "forgot 2990 more components without evidence for over 60 s"
