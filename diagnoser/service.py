@@ -11,7 +11,8 @@ out of immutable snapshots).
 
 Published: ``qbfd/<robot>/<component>/estimate`` on every step,
 ``qbfd/<robot>/state`` and ``qbfd/fleet`` every slice and whenever a level
-or a detection changes, hints on ``qbfd/<robot>/<component>/hint``.
+or a detection changes (at most every :data:`STATES_EVERY` s), hints on
+``qbfd/<robot>/<component>/hint``.
 Queryable: every one of those keys (wildcards included) from the latest
 values; ``?history=N`` on estimate keys returns the last N estimates.
 """
@@ -44,6 +45,8 @@ log = logging.getLogger("qbfd.diagnoser")
 
 #: A stop request ends the process within this long, under any load (see _ShutdownDeadline).
 SHUTDOWN_SECONDS = 1.5
+#: Robot and fleet states follow a change of level at most this often (and every slice anyway).
+STATES_EVERY = 0.1
 #: At most this long undeclaring publishers when stopping; the session's close takes the rest.
 UNDECLARE_SECONDS = 0.3
 
@@ -96,6 +99,8 @@ class DiagnoserService:
         self._p_failures: dict[tuple[str, str], float] = {}
         #: errors of periodic tasks, of publications and of handling messages, logged rate-limited
         self._errors = RateLimitedLog(log)
+        self._states_at = -float("inf")  # when the intake last published the states
+        self._states_wake = False  # a wake-up of the intake is due for them
         #: the robot and fleet states last published, read by the metrics endpoint's thread
         self.states: tuple[tuple[RobotState, ...], FleetState] | None = None
         self._stop: asyncio.Event | None = None
@@ -292,10 +297,24 @@ class DiagnoserService:
                 if handled % 2000 == 0:
                     await asyncio.sleep(0)  # let the ticker and shutdown run during a flood
             if self._dirty_states:
+                # at most every STATES_EVERY s: a flood of new components changes levels in every burst,
+                # and each publication of the states costs as much as the robots' components
+                now = self.clock()
+                if now < self._states_at + STATES_EVERY:
+                    if not self._states_wake:
+                        self._states_wake = True
+                        assert self._loop is not None
+                        self._loop.call_later(self._states_at + STATES_EVERY - now, self._states_due)
+                    continue
+                self._states_at = now
                 try:
-                    self._emit_states(self.clock())
+                    self._emit_states(now)
                 except Exception:  # recombination trouble must not stop the intake
                     self._errors("states", "while publishing robot and fleet states")
+
+    def _states_due(self) -> None:
+        self._states_wake = False
+        self._wake_set()
 
     def _log_counters(self) -> None:
         c = self.counters

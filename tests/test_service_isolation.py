@@ -12,9 +12,16 @@ import pytest
 
 from qbfd.common import keys
 from qbfd.common.logs import RateLimitedLog
-from qbfd.common.schema import MAX_MESSAGE_BYTES, Observation, decode_fleet_state, decode_robot_state, encode
+from qbfd.common.schema import (
+    MAX_MESSAGE_BYTES,
+    Observation,
+    RobotState,
+    decode_fleet_state,
+    decode_robot_state,
+    encode,
+)
 from qbfd.diagnoser.config import load_config
-from qbfd.diagnoser.service import DiagnoserService
+from qbfd.diagnoser.service import STATES_EVERY, DiagnoserService
 
 NORMAL = {"cpu": 20.0, "memory": 30e6, "threads": 4.0, "msg_rate": 10.0, "console_rate": 2.0}
 
@@ -187,3 +194,41 @@ def test_an_unencodable_message_is_isolated(failing, monkeypatch):
             assert failing == "estimate" and robot == "r1"  # the drain loop catches and logs it
     service._emit_states(clock[0])
     assert {keys.estimate_key("r2", "a"), keys.state_key("r2"), keys.FLEET_KEY} <= session.keys_put()
+
+
+def test_a_burst_of_new_components_publishes_the_states_at_most_every_states_every():
+    """50 new components, one every 10 ms: the states follow at most every STATES_EVERY s, and the last change
+    still reaches them soon after the burst (a wake-up is due, nothing waits for the next tick)."""
+    session = Session()
+    config = load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1})
+    service = DiagnoserService(session, config)  # real clocks: the intake's throttle runs on them
+
+    async def run():
+        service._loop = asyncio.get_running_loop()
+        service._wake, service._stop = asyncio.Event(), asyncio.Event()
+        task = asyncio.create_task(service._drain())
+        start = time.monotonic()
+        for i in range(50):
+            obs = Observation(robot="r1", component=f"c{i}", seq=0, t=time.time(), interval=1.0, alive=True,
+                              metrics=NORMAL)
+            service._enqueue("obs", keys.obs_key("r1", f"c{i}"), encode(obs))
+            await asyncio.sleep(0.01)  # the pace of the burst
+        burst = time.monotonic() - start
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and len(decode_robot_state(
+                service._latest.get(keys.state_key("r1"), encode_empty())).components) < 50:
+            await asyncio.sleep(0.01)  # polled with the deadline
+        settled = time.monotonic() - start - burst
+        service._stop.set()
+        service._wake.set()
+        await task
+        return burst, settled
+
+    def encode_empty():
+        return encode(RobotState(robot="r1", t=0.0, p_failure=0.0, level="STALE", detection="ok", components={},
+                                 failed=[], stale=[]))
+
+    burst, settled = asyncio.run(run())
+    published = sum(k == keys.state_key("r1") for k, _ in session.puts)
+    assert 1 <= published <= burst / STATES_EVERY + 2
+    assert settled < STATES_EVERY + 0.2
