@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -64,21 +66,26 @@ def test_warming_up_means_no_belief_yet_and_nothing_found_wrong():
     assert component_view(estimate(1.0, 0.1))["warming_up"] is False
 
 
-def test_diagnoser_is_judged_by_when_fleet_states_arrive_not_by_their_stamps():
-    """Waiting, then gone when nothing came; alive on arrival (whatever the stamp); gone after the limit, raised by long gaps."""
-    board = Board(gone_after=5.0, started=0.0)
+def test_diagnoser_presence_is_its_token_and_the_arrival_of_fleet_states_as_watch_says_it():
+    """Waiting, then gone when nothing came; alive on arrival (whatever the stamp); silent after the limit, raised by
+    long gaps; gone when its token leaves. The words are those of qbfd watch."""
+    board = Board(silent_after=5.0, started=0.0)
     assert board.diagnoser_status(1.0)["state"] == "waiting"
     never = board.diagnoser_status(6.0)
-    assert never["state"] == "gone" and "no update for 6 s" in never["message"]
+    assert never["state"] == "gone" and never["message"].startswith("diagnoser gone or not started")
+    board.diagnoser_token(True, 9.0)
     board.apply(fleet(t=0.0), arrived=10.0)  # a stamp from long ago: arrival decides
-    assert board.diagnoser_status(12.0)["state"] == "alive"
-    gone = board.diagnoser_status(15.5)
-    assert gone["state"] == "gone" and gone["message"] == "diagnoser gone: no update for 6 s"
+    alive = board.diagnoser_status(12.0)
+    assert alive["state"] == "alive" and alive["message"].startswith("diagnoser up") and alive["age"] == 2.0
+    silent = board.diagnoser_status(15.5)
+    assert silent["state"] == "silent" and silent["message"].startswith("no update for 6 s")
     for arrived in (20.0, 24.0, 28.0):  # a diagnoser publishing every 4 s
         board.apply(fleet(t=arrived), arrived=arrived)
-    alive = board.diagnoser_status(38.0)  # the gap of 10 s before them raised the limit to 3 x 10 s
-    assert alive["state"] == "alive" and alive["limit"] == 30.0
-    assert board.diagnoser_status(58.5)["state"] == "gone"
+    assert board.diagnoser_status(38.0)["state"] == "alive"  # the gap of 10 s before them: the limit is 3 x 10 s
+    assert board.diagnoser_status(58.5)["state"] == "silent"
+    board.diagnoser_token(False, 60.0)
+    gone = board.diagnoser_status(62.0)
+    assert gone["state"] == "gone" and gone["message"].startswith("diagnoser gone: it left 2 s ago")
 
 
 def test_a_page_that_falls_behind_is_dropped_not_buffered():
@@ -134,7 +141,7 @@ async def test_routes_serve_the_packaged_page_and_refuse_the_rest():
 
 async def test_event_stream_gives_a_snapshot_then_pushes_what_arrives():
     """A page gets a snapshot first; an estimate and a fleet state arriving later are pushed as an update and a status."""
-    server = WebServer(Board(gone_after=5.0, started=time.monotonic()), push_period=0.05)
+    server = WebServer(Board(silent_after=5.0, started=time.monotonic()), push_period=0.05)
     _, port = await server.listen("127.0.0.1", 0)
     stop = asyncio.Event()
     running = asyncio.create_task(server.run(stop))
@@ -152,7 +159,7 @@ async def test_event_stream_gives_a_snapshot_then_pushes_what_arrives():
     assert (planner["level"], planner["diagnosis"], planner["points"]) == ("ERROR", "deadlock", [[now, 0.97]])
     assert update["fleet"]["robots"] == {"r1": "OK"}
     status = await _next_event(reader, "status")
-    assert status["state"] == "alive" and status["message"].startswith("diagnoser alive")
+    assert status["state"] == "alive" and status["message"].startswith("diagnoser up")
     server.intake(keys.estimate_key("r1", "planner"), b"\xc1 not msgpack")  # refused, the stream goes on
     server.intake(keys.estimate_key("r1", "planner"), encode(estimate(now + 1, 0.1, component="planner")))
     update = await _next_event(reader, "update")
@@ -197,9 +204,9 @@ def _state(port: int) -> dict | None:
         return None
 
 
-def test_a_live_web_server_takes_the_past_from_history_and_tells_when_the_diagnoser_is_gone():
-    """Started after the diagnoser, the series reach back before its start (?history); a stopped diagnoser reads gone,
-    and one that comes back alive, with its history asked again."""
+def test_a_live_web_server_takes_the_past_from_history_and_tells_when_the_diagnoser_is_silent_or_gone():
+    """Started after the diagnoser, the series reach back before its start (?history); a frozen diagnoser reads silent
+    and, thawed, alive again with its history asked again; a stopped one reads gone, and one started anew alive."""
     with router() as endpoint, qbfd_process(
         "diagnoser", "--connect", endpoint, "--warmup", "2", "--stale-after", "2", "--log-level", "WARNING"
     ) as diagnoser, client(endpoint) as session:
@@ -207,7 +214,7 @@ def test_a_live_web_server_takes_the_past_from_history_and_tells_when_the_diagno
         pump([agent], lambda: len([m for m in _history(session) if m.posterior]) >= 5, 30, "5 estimates with a belief")
         started = time.time()
         port = free_tcp_port()
-        with qbfd_process("web", "--listen", f"127.0.0.1:{port}", "--connect", endpoint, "--gone-after", "2"):
+        with qbfd_process("web", "--listen", f"127.0.0.1:{port}", "--connect", endpoint, "--silent-after", "2"):
             state = wait_for(lambda: (s := _state(port)) and "r1/a" in s["components"] and s, 20, "r1/a on the page")
             before = [t for t, _ in state["components"]["r1/a"]["points"] if t < started]
             assert len(before) >= 5, state["components"]["r1/a"]["points"]
@@ -216,13 +223,24 @@ def test_a_live_web_server_takes_the_past_from_history_and_tells_when_the_diagno
             pump([agent], lambda: max(t for t, _ in _state(port)["components"]["r1/a"]["points"]) > time.time() - 1,
                  10, "a live point")
             assert state["server"]["history_loads"] == 1
+            # frozen: its liveliness token stays (until its lease ends), its fleet states stop
+            os.kill(diagnoser.pid, signal.SIGSTOP)
+            try:
+                # until the pages were told, not only until /api/state would say it
+                silent = wait_for(lambda: (s := _state(port))["server"]["pushed_state"] == "silent" and s["diagnoser"],
+                                  10, "silent pushed to the pages")
+            finally:
+                os.kill(diagnoser.pid, signal.SIGCONT)
+            assert silent["message"].startswith("no update for ") and "token is still there" in silent["message"]
+            # thawed: alive, and the history is asked once more to fill what was missed
+            wait_for(lambda: (s := _state(port))["diagnoser"]["state"] == "alive" and s["server"]["history_loads"] == 2,
+                     15, "alive again, history asked again")
             stop_group(diagnoser)
-            gone = wait_for(lambda: (s := _state(port)["diagnoser"])["state"] == "gone" and s, 15, "diagnoser gone")
-            assert gone["message"].startswith("diagnoser gone: no update for ")
-            # back again: alive, and the history is asked once more to fill what was missed
+            gone = wait_for(lambda: (s := _state(port)["diagnoser"])["state"] == "gone" and s, 10, "diagnoser gone")
+            assert gone["message"].startswith("diagnoser gone: it left ")  # its token, at once
             with qbfd_process("diagnoser", "--connect", endpoint, "--warmup", "2", "--log-level", "WARNING"):
                 pump([agent], lambda: (s := _state(port))["diagnoser"]["state"] == "alive"
-                     and s["server"]["history_loads"] == 2, 20, "diagnoser back, history asked again")
+                     and s["server"]["history_loads"] == 3, 20, "a new diagnoser alive, its history asked")
 
 
 def _history(session) -> list[Estimate]:

@@ -53,7 +53,7 @@ def _answers(url: str) -> bool:
 @pytest.mark.slow
 def test_page_shows_a_deadlock_then_recovery_then_the_diagnoser_gone(chromium, tmp_path):
     """The page, pushed from zenoh without a reload: all OK, the deadlocked planner ERROR "deadlock" in red, OK after
-    recovery, and "diagnoser gone: no update for N s" once the diagnoser stops."""
+    recovery, and "diagnoser gone" once the diagnoser stops."""
     run_dir = tmp_path / "run"
     with router() as endpoint, qbfd_process(
         "diagnoser", "--connect", endpoint, "--warmup", "6", "--stale-after", "4", "--log-level", "WARNING"
@@ -62,7 +62,7 @@ def test_page_shows_a_deadlock_then_recovery_then_the_diagnoser_gone(chromium, t
     ), qbfd_process(*agent_args("r1", endpoint, run_dir)):
         port = free_tcp_port()
         url = f"http://127.0.0.1:{port}/"
-        with qbfd_process("web", "--listen", f"127.0.0.1:{port}", "--connect", endpoint, "--gone-after", "3"), \
+        with qbfd_process("web", "--listen", f"127.0.0.1:{port}", "--connect", endpoint, "--silent-after", "3"), \
                 Browser(chromium, tmp_path / "chromium") as page:
             wait_for(lambda: _answers(url), 20, f"qbfd web answering at {url}")
             page.navigate(url)
@@ -79,7 +79,7 @@ def test_page_shows_a_deadlock_then_recovery_then_the_diagnoser_gone(chromium, t
             # the line of p_failure rose to the top of its box (y near 0 is p near 1)
             assert len(failed["points"]) > 5 and failed["points"][-1][1] < 10, failed["points"][-5:]
             header = wait_for(lambda: (h := page.evaluate(HEADER))["robot"] == "ERROR" and h, 5, "robot r1 ERROR")
-            assert header["fleet"] == "ERROR" and header["diagnoser"].startswith("diagnoser alive")
+            assert header["fleet"] == "ERROR" and header["diagnoser"].startswith("diagnoser up")
             others = _rows(page)
             assert all(others[f"r1/{c}"]["level"] == "OK" for c in COMPONENTS if c != "planner")
             page.screenshot(tmp_path / "deadlock.png")
@@ -92,5 +92,5 @@ def test_page_shows_a_deadlock_then_recovery_then_the_diagnoser_gone(chromium, t
             stop_group(diagnoser)
             gone = wait_for(lambda: (h := page.evaluate(HEADER))["diagnoser"].startswith("diagnoser gone") and h, 15,
                             "the page saying the diagnoser is gone", interval=0.2)
-            assert "no update for" in gone["diagnoser"] and gone["connection"] == "open"
+            assert "it left" in gone["diagnoser"] and gone["connection"] == "open"
             assert gone["marker"], "the page was reloaded: updates must come by push"

@@ -11,23 +11,21 @@ Two clocks, kept apart on purpose:
 * the stamps ``t`` of the messages are the diagnoser's wall clock. The
   p_failure series and its time window are read on that clock only, so a
   browser or web host whose clock is off draws the same lines;
-* whether the diagnoser is alive is judged by when its fleet states *arrive*
-  here (monotonic), never by their stamps: a diagnoser that stopped publishing
-  is gone whatever its clock said.
+* whether the diagnoser is alive is judged as ``qbfd watch`` judges it
+  (:class:`~qbfd.common.client.WatchView`, so the page and the terminal say
+  the same words): gone when its liveliness token left, silent ("no update
+  for N s") when its fleet states stopped *arriving* here (monotonic), never
+  by their stamps.
 """
 
 from __future__ import annotations
 
 import bisect
-from collections import deque
 from typing import Any, Iterable
 
+from qbfd.common import keys
+from qbfd.common.client import WatchView
 from qbfd.common.schema import Estimate, FleetState, RobotState
-
-#: How many gaps between fleet states the "gone" limit looks back over.
-_GAPS_KEPT = 10
-#: The diagnoser is gone after this many of its longest recent gaps without a fleet state.
-_GAPS_TO_GONE = 3.0
 
 
 def _body(msg: Estimate | RobotState | FleetState) -> dict[str, Any]:
@@ -50,21 +48,20 @@ class Board:
     ----------
     window:
         Seconds of p_failure kept per component, on the diagnoser's clock.
-    gone_after:
+    silent_after:
         Seconds without a fleet state after which the diagnoser counts as
-        gone; raised to three times the longest recent gap between fleet
-        states, so a diagnoser with a long slice is not called gone between
-        two of its regular publications.
+        silent ("no update for N s"); raised to three times the longest
+        recent gap between fleet states, so a diagnoser with a long slice is
+        not called silent between two of its regular publications.
     started:
         When the web server started (monotonic s): a diagnoser never heard
-        of is gone ``gone_after`` s after it.
+        of is gone ``silent_after`` s after it.
     max_points:
         At most this many points per component series (the oldest go first).
     """
 
-    def __init__(self, window: float = 300.0, gone_after: float = 5.0, started: float = 0.0, max_points: int = 600):
+    def __init__(self, window: float = 300.0, silent_after: float = 5.0, started: float = 0.0, max_points: int = 600):
         self.window = window
-        self.gone_after = gone_after
         self.started = started
         self.max_points = max_points
         self.fleet: FleetState | None = None
@@ -74,8 +71,8 @@ class Board:
         self.series: dict[tuple[str, str], list[tuple[float, float]]] = {}
         #: the newest diagnoser stamp seen: the right end of every series
         self.now_t: float | None = None
-        self.fleet_arrived: float | None = None
-        self._fleet_gaps: deque[float] = deque(maxlen=_GAPS_KEPT)
+        #: the diagnoser's presence: its liveliness token and the arrival of its fleet states
+        self.presence = WatchView(started, silent_after)
         self._fleet_changed = False
         self._robots_changed: set[str] = set()
         self._new_points: dict[tuple[str, str], list[tuple[float, float]]] = {}
@@ -91,9 +88,7 @@ class Board:
             self._robots_changed.add(msg.robot)
             self._advance(msg.t)
         elif isinstance(msg, FleetState):
-            if self.fleet_arrived is not None and arrived > self.fleet_arrived:
-                self._fleet_gaps.append(arrived - self.fleet_arrived)
-            self.fleet_arrived = arrived if self.fleet_arrived is None else max(self.fleet_arrived, arrived)
+            self.presence.add(keys.FLEET_KEY, msg, arrived)
             self.fleet = msg
             self._fleet_changed = True
             self._advance(msg.t)
@@ -151,24 +146,29 @@ class Board:
             self._trim(key)
 
     # ------------------------------------------------------------- outputs
-    def diagnoser_status(self, now: float) -> dict[str, Any]:
-        """Whether the diagnoser is alive, judged by the arrival of its fleet states (``now``: monotonic s)."""
-        limit = max([self.gone_after, *(_GAPS_TO_GONE * g for g in self._fleet_gaps)])
-        if self.fleet_arrived is None:
-            age = max(0.0, now - self.started)
-            if age <= limit:
-                return {"state": "waiting", "age": age, "limit": limit, "message": "waiting for the diagnoser"}
-            return {"state": "gone", "age": age, "limit": limit,
-                    "message": f"diagnoser gone: no update for {age:.0f} s (none received yet)"}
-        age = max(0.0, now - self.fleet_arrived)
-        if age <= limit:
-            return {"state": "alive", "age": age, "limit": limit,
-                    "message": f"diagnoser alive: last update {age:.1f} s ago"}
-        return {"state": "gone", "age": age, "limit": limit, "message": f"diagnoser gone: no update for {age:.0f} s"}
+    def diagnoser_token(self, present: bool, now: float) -> None:
+        """The diagnoser's liveliness token appeared (``present``) or left, at ``now`` (monotonic s)."""
+        self.presence.token(keys.DIAGNOSER_KEY, present, now)
 
-    def _components(self, keys: Iterable[tuple[str, str]], points: dict[tuple[str, str], list]) -> dict[str, Any]:
+    def diagnoser_status(self, now: float) -> dict[str, Any]:
+        """Is the diagnoser there (``now``: monotonic s): ``state`` alive, waiting, silent or gone, and the words of
+        ``qbfd watch`` for it; ``age``: seconds since its last fleet state (or since the start, before any)."""
+        message = self.presence.status(now)
+        if message.startswith("diagnoser up"):
+            state = "alive"
+        elif message.startswith("waiting"):
+            state = "waiting"
+        elif message.startswith("no update"):
+            state = "silent"  # its token is there (or never was), its fleet states stopped
+        else:
+            state = "gone"  # its token left, none was ever heard of, or this side lost its router
+        arrived = self.presence.arrived
+        age = max(0.0, now - (self.started if arrived is None else arrived))
+        return {"state": state, "age": age, "message": message}
+
+    def _components(self, which: Iterable[tuple[str, str]], points: dict[tuple[str, str], list]) -> dict[str, Any]:
         out = {}
-        for key in sorted(keys):
+        for key in sorted(which):
             est = self.estimates.get(key)
             if est is None:
                 continue

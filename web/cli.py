@@ -32,9 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--window", type=seconds, default=300.0, metavar="S",
                         help="seconds of p_failure drawn per component (default 300)")
-    parser.add_argument("--gone-after", type=seconds, default=5.0, metavar="S",
-                        help="the diagnoser counts as gone after S s without a fleet state, or three of its "
-                        "longest recent gaps if longer (default 5)")
+    parser.add_argument("--silent-after", type=seconds, default=5.0, metavar="S",
+                        help="'no update for N s' after S s without a fleet state from the diagnoser, or three of "
+                        "its longest recent gaps if longer (default 5); 'diagnoser gone' when its liveliness token "
+                        "leaves")
     parser.add_argument("--history", type=int, default=300, metavar="N",
                         help="past estimates per component asked from the diagnoser at start (default 300)")
     transport.add_arguments(parser)
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
 
 async def _serve(args: argparse.Namespace) -> None:
     address: ListenAddress = args.listen
-    board = Board(window=args.window, gone_after=args.gone_after, started=time.monotonic())
+    board = Board(window=args.window, silent_after=args.silent_after, started=time.monotonic())
     server = WebServer(board, history=args.history)
     # bind before zenoh: a taken port is the commonest mistake and costs no connection attempt
     try:

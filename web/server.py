@@ -1,8 +1,9 @@
 """``qbfd web``'s server: zenoh in, HTTP and server-sent events out, on one asyncio loop.
 
-Zenoh delivers estimates, robot and fleet states on its own threads; their
-callbacks only append the raw bytes, with the time they arrived, to a bounded
-deque. Every ``push_period`` the loop decodes what came, folds it into the
+Zenoh delivers estimates, robot and fleet states, and the diagnoser's
+liveliness token, on its own threads; their callbacks only append the raw
+bytes, with the time they arrived, to a bounded deque. Every
+``push_period`` the loop decodes what came, folds it into the
 :class:`~qbfd.web.board.Board` and sends one ``update`` event with what
 changed to every connected page, so a burst of estimates costs one event per
 page, not one per estimate. A ``status`` event (is the diagnoser alive) goes
@@ -26,6 +27,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any, Callable
+
+import zenoh
 
 from qbfd.common import keys
 from qbfd.common.client import decode_reply, query
@@ -110,7 +113,8 @@ class WebServer:
         self.pages: set[_Page] = set()
         self.intake_dropped = 0
         self.history_loads = 0  # answered ?history queries: at start, and after each return of the diagnoser
-        self._intake: deque[tuple[float, str, bytes]] = deque(maxlen=INTAKE_LIMIT)
+        self.pushed_state: str | None = None  # the diagnoser's state the pages were last told
+        self._intake: deque[tuple[float, str, bytes | None]] = deque(maxlen=INTAKE_LIMIT)  # None: the token left
         self._server: asyncio.AbstractServer | None = None
         self._declared: list[Any] = []
         self._tasks: list[asyncio.Task] = []
@@ -118,8 +122,9 @@ class WebServer:
         self._handlers: set[asyncio.Task] = set()  # requests being served, finished before run() returns
 
     # --------------------------------------------------------- zenoh side
-    def intake(self, key: str, payload: bytes, arrived: float | None = None) -> None:
-        """Runs on zenoh's threads: a bounded append, nothing else."""
+    def intake(self, key: str, payload: bytes | None, arrived: float | None = None) -> None:
+        """Runs on zenoh's threads: a bounded append, nothing else (on the diagnoser's token key: b"" it is
+        there, None it left)."""
         if len(self._intake) == INTAKE_LIMIT:
             self.intake_dropped += 1
         self._intake.append((self.clock() if arrived is None else arrived, key, payload))
@@ -127,10 +132,16 @@ class WebServer:
     def _on_sample(self, sample: Any) -> None:
         self.intake(str(sample.key_expr), sample.payload.to_bytes())
 
+    def _on_token(self, sample: Any) -> None:
+        self.intake(str(sample.key_expr), b"" if sample.kind == zenoh.SampleKind.PUT else None)
+
     def _fold_intake(self) -> None:
         while self._intake:
             arrived, key, payload = self._intake.popleft()
-            self.board.apply(decode_reply(key, payload), arrived)
+            if key == keys.DIAGNOSER_KEY:
+                self.board.diagnoser_token(payload is not None, arrived)
+            elif payload is not None:
+                self.board.apply(decode_reply(key, payload), arrived)
 
     async def load_history(self) -> None:
         """Ask the diagnoser for the latest states and the past estimates (``?history=N``), then resend snapshots.
@@ -168,7 +179,6 @@ class WebServer:
         self._broadcast(event)
 
     async def _pump(self) -> None:
-        last_state = None
         next_status = 0.0
         while True:
             await asyncio.sleep(self.push_period)  # the push cadence, not synchronisation
@@ -178,14 +188,14 @@ class WebServer:
                 self._broadcast(sse_event("update", changes))
             now = self.clock()
             status = self.board.diagnoser_status(now)
-            if status["state"] != last_state or now >= next_status:
+            if status["state"] != self.pushed_state or now >= next_status:
                 status["intake_dropped"] = self.intake_dropped
                 self._broadcast(sse_event("status", status))
                 next_status = now + STATUS_PERIOD
-                if last_state == "gone" and status["state"] == "alive":
+                if self.pushed_state in ("gone", "silent") and status["state"] == "alive":
                     # back after a gap (restart, router outage): fill the series it missed
                     self._tasks.append(asyncio.create_task(self.load_history()))
-                last_state = status["state"]
+                self.pushed_state = status["state"]
 
     # --------------------------------------------------------------- HTTP
     async def _respond(self, writer: asyncio.StreamWriter, status: int, body: bytes, ctype: str) -> None:
@@ -240,7 +250,7 @@ class WebServer:
                     await self._stream(writer)
             elif path == "/api/state":
                 server = {"pages": len(self.pages), "intake_dropped": self.intake_dropped,
-                          "history_loads": self.history_loads}
+                          "history_loads": self.history_loads, "pushed_state": self.pushed_state}
                 body = json.dumps({**self.board.snapshot(self.clock()), "server": server}).encode()
                 await self._respond(writer, 200, body, "application/json")
             elif path in self.files:
@@ -267,6 +277,9 @@ class WebServer:
         """Subscribe, load the history, push until ``stop`` is set."""
         if self.session is not None:
             self._declared = [self.session.declare_subscriber(k, self._on_sample) for k in SUBSCRIPTIONS]
+            self._declared.append(
+                self.session.liveliness().declare_subscriber(keys.DIAGNOSER_KEY, self._on_token, history=True)
+            )
         self._tasks = [asyncio.create_task(self._pump()), asyncio.create_task(self.load_history())]
         try:
             await stop.wait()

@@ -41,8 +41,8 @@ function fmt(p) {
 
 function age(t) {
   if (t === null || t === undefined || state.nowT === null) return "-";
-  // nowT stops with the diagnoser: a gone diagnoser's evidence keeps ageing
-  const gone = state.diagnoser && state.diagnoser.state === "gone" ? state.diagnoser.age : 0;
+  // nowT stops with the diagnoser: a gone or silent diagnoser's evidence keeps ageing
+  const gone = state.diagnoser && ["gone", "silent"].includes(state.diagnoser.state) ? state.diagnoser.age : 0;
   return Math.max(0, state.nowT - t + gone).toFixed(1) + " s";
 }
 
@@ -100,7 +100,7 @@ function applyStatus(st) {
   const d = document.getElementById("diagnoser");
   d.dataset.state = st.state;
   d.textContent = st.message;
-  document.body.classList.toggle("diagnoser-gone", st.state === "gone");
+  document.body.classList.toggle("diagnoser-gone", st.state === "gone" || st.state === "silent");
   for (const [key, c] of Object.entries(state.components)) {
     const tr = rows.get(key);
     if (tr) tr.querySelector(".age").textContent = age(c.view.evidence_t);
