@@ -129,7 +129,7 @@ def render(
         f = fleets[-1]
         out.append(clip(
             f"fleet: {_colour(f.level, colour)}  p_failure {f.p_failure:.3f}  expected failed robots "
-            f"{f.expected_failed:.2f}  ({len(f.robots)} robots)", width
+            f"{f.expected_failed:.2f}  ({len(f.robots) + f.omitted} robots)", width
         ))
     if robots:
         header = ["ROBOT", "LEVEL", "P_FAILURE", "FAILED", "STALE"]
@@ -321,7 +321,8 @@ class WatchView:
         for msg in self.latest.values():
             if not isinstance(msg, RobotState):
                 continue
-            if isinstance(fleet, FleetState) and msg.robot not in fleet.robots:
+            # a fleet too large for one message does not list every robot: then absence says nothing
+            if isinstance(fleet, FleetState) and not fleet.omitted and msg.robot not in fleet.robots:
                 notes[msg.robot] = "left: no longer in the fleet"
             elif msg.robot in self.agents_left:
                 notes[msg.robot] = f"left: its agent went {max(0.0, now - self.agents_left[msg.robot]):.0f} s ago"

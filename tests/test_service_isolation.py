@@ -11,9 +11,11 @@ import time
 import pytest
 
 from qbfd.common import keys
+from qbfd.common.client import WatchView
 from qbfd.common.logs import RateLimitedLog
 from qbfd.common.schema import (
     MAX_MESSAGE_BYTES,
+    FleetState,
     Observation,
     RobotState,
     decode_fleet_state,
@@ -232,3 +234,15 @@ def test_a_burst_of_new_components_publishes_the_states_at_most_every_states_eve
     published = sum(k == keys.state_key("r1") for k, _ in session.puts)
     assert 1 <= published <= burst / STATES_EVERY + 2
     assert settled < STATES_EVERY + 0.2
+
+
+def test_qbfd_watch_counts_robots_a_fleet_state_left_out_and_marks_none_of_them_left():
+    """A fleet state with omitted robots: the fleet line counts them, and an unlisted robot is not 'left'."""
+    view = WatchView(started=0.0)
+    view.add(keys.FLEET_KEY, FleetState(t=1000.0, p_failure=0.1, expected_failed=0.1, level="OK", robots={"r1": "OK"},
+                                        omitted=4999), 1.0)
+    for robot in ("r1", "r2"):
+        view.add(keys.state_key(robot), RobotState(robot=robot, t=1000.0, p_failure=0.0, level="OK", detection="ok",
+                                                   components={"a": "OK"}, failed=[], stale=[]), 1.0)
+    frame = view.frame(now=2.0, wall=1001.0, width=120)
+    assert "(5000 robots)" in frame and "left" not in frame
