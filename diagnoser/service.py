@@ -431,8 +431,10 @@ class _ShutdownDeadline:
 
     def request(self, signum: int, _frame: object = None) -> None:
         if self._timer is not None:
-            self._exit(f"second {signal.Signals(signum).name}")
-        self._timer = threading.Timer(SHUTDOWN_SECONDS, self._exit, args=(f"{SHUTDOWN_SECONDS:g} s after the stop request",))
+            self._exit(f"a second {signal.Signals(signum).name} while stopping")
+            return
+        late = f"still stopping {SHUTDOWN_SECONDS:g} s after the stop request"
+        self._timer = threading.Timer(SHUTDOWN_SECONDS, self._exit, args=(late,))
         self._timer.daemon = True
         self._timer.start()
         try:
@@ -442,7 +444,7 @@ class _ShutdownDeadline:
 
     @staticmethod
     def _exit(why: str) -> None:
-        log.warning("still stopping %s: exiting now", why)
+        log.warning("%s: exiting now", why)
         for handler in logging.getLogger().handlers:
             try:
                 handler.flush()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import signal
 import time
 
 import pytest
@@ -22,6 +23,7 @@ from qbfd.common.schema import (
     decode_robot_state,
     encode,
 )
+from qbfd.diagnoser import service as service_module
 from qbfd.diagnoser.config import load_config
 from qbfd.diagnoser.service import STATES_EVERY, DiagnoserService
 
@@ -177,8 +179,6 @@ def test_an_unencodable_message_is_isolated(failing, monkeypatch):
     session = Session()
     clock = [1000.0]
     service = service_with(session, clock)
-    import qbfd.diagnoser.service as service_module
-
     real = service_module.encode
 
     def encode_or_fail(message):
@@ -246,3 +246,22 @@ def test_qbfd_watch_counts_robots_a_fleet_state_left_out_and_marks_none_of_them_
                                                    components={"a": "OK"}, failed=[], stale=[]), 1.0)
     frame = view.frame(now=2.0, wall=1001.0, width=120)
     assert "(5000 robots)" in frame and "left" not in frame
+
+
+def test_a_stop_request_ends_the_process_after_the_deadline_and_a_second_one_at_once(monkeypatch, caplog):
+    """The first SIGTERM asks the service to stop and, SHUTDOWN_SECONDS later, ends the process if it is still
+    there; a second signal ends it at once. (os._exit is replaced: this process goes on.)"""
+    exits: list[int] = []
+    monkeypatch.setattr(service_module.os, "_exit", lambda code: exits.append(code))
+    monkeypatch.setattr(service_module, "SHUTDOWN_SECONDS", 0.05)
+    stops: list[bool] = []
+    deadline = service_module._ShutdownDeadline(lambda: stops.append(True))
+    caplog.set_level(logging.WARNING, logger="qbfd.diagnoser")
+    deadline.request(signal.SIGTERM)
+    assert stops == [True] and exits == []
+    end = time.monotonic() + 5.0
+    while not exits and time.monotonic() < end:
+        time.sleep(0.01)  # polled with the deadline: the timer's thread ends the process
+    assert exits == [0] and "still stopping 0.05 s after the stop request" in caplog.text
+    deadline.request(signal.SIGINT)
+    assert exits == [0, 0] and "a second SIGINT while stopping: exiting now" in caplog.text and stops == [True]
