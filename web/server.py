@@ -151,11 +151,12 @@ class WebServer:
         """
         if self.session is None:
             return
-        selector = f"{keys.PREFIX}/**?history={self.history}"
+        # one selector per subscription, leaf patterns: what an access control list lets a viewer ask
+        selectors = [f"{k}?history={self.history}" for k in SUBSCRIPTIONS]
         try:
-            replies = await asyncio.to_thread(query, self.session, selector, 5.0)
+            replies = await asyncio.to_thread(query, self.session, selectors, 5.0)
         except Exception as exc:  # the page still fills from the live samples
-            log.warning("history query %s failed: %s", selector, exc)
+            log.warning("history query %s failed: %s", ", ".join(selectors), exc)
             return
         arrived = self.clock()
         past = [m for _, m in replies if isinstance(m, Estimate)]

@@ -50,8 +50,12 @@ new_key() {
 sign() {
     openssl req -new -key "$2" -subj "/CN=$1" -out "$work/$1.csr"
     printf '%s\n' "$3" > "$work/$1.ext"
-    openssl x509 -req -in "$work/$1.csr" -CA "$dir/ca.pem" -CAkey "$dir/ca.key" -CAcreateserial \
-        -CAserial "$work/ca.srl" -days $days -sha256 -extfile "$work/$1.ext" -out "$dir/$1.pem" 2>/dev/null
+    # quiet when it works ("Certificate request self-signature ok"), all of it when not
+    if ! openssl x509 -req -in "$work/$1.csr" -CA "$dir/ca.pem" -CAkey "$dir/ca.key" -CAcreateserial \
+        -CAserial "$work/ca.srl" -days $days -sha256 -extfile "$work/$1.ext" -out "$dir/$1.pem" 2>"$work/err"; then
+        cat "$work/err" >&2
+        exit 1
+    fi
     chmod 644 "$dir/$1.pem"
 }
 
