@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from collections import deque
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
 import zenoh
 
@@ -166,11 +166,16 @@ def has_data(messages: Iterable[Any]) -> bool:
     return any(isinstance(m, (Estimate, RobotState, FleetState)) for m in messages)
 
 
-def query(session: Any, selector: str, timeout: float = 2.0) -> list[tuple[str, Any]]:
-    """All replies to a get, decoded (blocking: call from a thread in async code)."""
+def query(session: Any, selector: str | Sequence[str], timeout: float = 2.0) -> list[tuple[str, Any]]:
+    """All replies to a get, decoded (blocking: call from a thread in async code).
+
+    Several selectors are asked at once, so the wait is one ``timeout``, not one each.
+    """
     out = []
+    selectors = [selector] if isinstance(selector, str) else list(selector)
     # no consolidation: a ?history=N query answers N samples on the same key
-    for reply in session.get(selector, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+    pending = [session.get(s, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE) for s in selectors]
+    for reply in (r for replies in pending for r in replies):
         if reply.ok is None:
             out.append(("<error>", reply.err.payload.to_string() if reply.err else "error"))
             continue
@@ -375,12 +380,12 @@ def run_watch(args: argparse.Namespace) -> int:
             session.liveliness().declare_subscriber(keys.DIAGNOSER_KEY, liveliness, history=True),
             session.liveliness().declare_subscriber(agents, liveliness, history=True),
         ]
-        selectors = [f"{keys.PREFIX}/{args.robot}/**"] + ([keys.FLEET_KEY] if args.robot == "*" else [])
-        for selector in selectors:
-            for key, msg in query(session, selector):
-                if has_data([msg]):
-                    with lock:
-                        view.add(key, msg, time.monotonic())
+        # leaf patterns: what an access control list lets a viewer ask (deploy/zenoh/secure)
+        selectors = [f"{keys.PREFIX}/{args.robot}/*/estimate", f"{keys.PREFIX}/{args.robot}/state"]
+        for key, msg in query(session, selectors + ([keys.FLEET_KEY] if args.robot == "*" else [])):
+            if has_data([msg]):
+                with lock:
+                    view.add(key, msg, time.monotonic())
         if args.once:
             # the subscribers' history may not have come yet: ask for the tokens present now
             for token in (keys.DIAGNOSER_KEY, agents):

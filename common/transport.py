@@ -5,6 +5,8 @@ router ``tcp/127.0.0.1:7447``) and ``--zenoh-config FILE.json5``; the file is
 read first and the flags override it. Multicast scouting is off unless the
 file turns it on: qbfd finds its router by endpoint, and on a shared network
 scouting would make robots join whatever zenoh happens to be around.
+A secret the configuration names or holds (password, private key) that
+others can read stops it (:mod:`qbfd.common.secure`).
 """
 
 from __future__ import annotations
