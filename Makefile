@@ -30,6 +30,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m qbfd.bench.diagnoser
 	$(PY) -m qbfd.bench.recombination
+	$(PY) -m qbfd.bench.receive
 	$(PY) -m qbfd.agent.bench
 
 clean:

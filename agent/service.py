@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import secrets
 import selectors
 import signal
@@ -28,6 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
+from zenoh.ext import AdvancedPublisher, CacheConfig, MissDetectionConfig, declare_advanced_publisher
 
 from qbfd.agent.config import AgentConfig, ComponentConfig
 from qbfd.agent.console import LogFollower, PipeRelay
@@ -54,6 +56,41 @@ _LOG_EVERY = 1000
 
 def _worth_logging(count: int) -> bool:
     return count <= _LOG_FIRST or count % _LOG_EVERY == 0
+
+
+#: Seconds of observations each publisher keeps for the diagnoser to fetch
+#: again after an outage of the router (or of this agent's link to it): a
+#: 10 s outage plus the reconnection delay, with room to spare.
+CACHE_SECONDS = 30.0
+#: ... but never more samples than this per component, whatever the rate.
+CACHE_MAX_SAMPLES = 1000
+#: Period of the publishers' heartbeats (their last sequence number), by which
+#: the diagnoser learns of samples it missed when no later one came yet.
+HEARTBEAT = 1.0
+
+
+def cache_samples(min_interval: float) -> int:
+    """How many observations a component's publisher caches: ``CACHE_SECONDS`` at the fastest rate."""
+    return max(1, min(CACHE_MAX_SAMPLES, math.ceil(CACHE_SECONDS / min_interval)))
+
+
+def observation_publisher(session: zenoh.Session, key: str, min_interval: float) -> AdvancedPublisher:
+    """The publisher of one component's observations, sampled at most every ``min_interval`` s.
+
+    Zenoh's advanced publisher numbers its samples and keeps the last ones,
+    so that a diagnoser that missed some (the router was restarted, a put
+    was dropped, this process was stopped) fetches them again; its liveliness
+    token tells a diagnoser when it appears again after an outage, and its
+    heartbeat when the last samples were missed.
+    """
+    return declare_advanced_publisher(
+        session,
+        key,
+        congestion_control=zenoh.CongestionControl.DROP,
+        cache=CacheConfig(cache_samples(min_interval)),
+        sample_miss_detection=MissDetectionConfig(heartbeat=HEARTBEAT),
+        publisher_detection=True,
+    )
 
 
 class StopSignal:
@@ -125,7 +162,7 @@ class MonitoredComponent:
     publish_failures: int = 0
     last_sample: float = 0.0
     next_due: float = 0.0
-    publisher: zenoh.Publisher | None = None
+    publisher: AdvancedPublisher | None = None
     subscribers: list[zenoh.Subscriber] = field(default_factory=list)
 
     @property
@@ -207,6 +244,12 @@ class Agent:
         # (deque append/popleft are atomic)
         self._hints: collections.deque[tuple[MonitoredComponent, Hint]] = collections.deque()
         self._token: zenoh.LivelinessToken | None = None
+        self._transport_events: zenoh.TransportEventsListener | None = None
+        # the routers the session is connected to, when it lost the last one
+        # and when one came back (monotonic s), kept by a zenoh callback
+        self._routers: set[str] = set()
+        self._router_lost_at: float | None = None
+        self._router_back_at = -math.inf
         # one reading of a network namespace's TCP tables serves every
         # component in it due in the same pass of the loop
         self._tcp_tables = TcpTables()
@@ -240,10 +283,11 @@ class Agent:
     def start(self) -> None:
         """Declare publishers, subscribers and the liveliness token."""
         session = self._session
+        self._transport_events = session.info.declare_transport_events_listener(self._on_transport, history=True)
         for component in self.components:
             spec = self.config.components[component.name]
-            component.publisher = session.declare_publisher(
-                obs_key(self.robot, component.name), congestion_control=zenoh.CongestionControl.DROP
+            component.publisher = observation_publisher(
+                session, obs_key(self.robot, component.name), self.config.min_interval
             )
             component.subscribers.append(
                 session.declare_subscriber(
@@ -259,6 +303,32 @@ class Agent:
             "robot %s: watching %d component(s): %s",
             self.robot, len(self.components), ", ".join(c.name for c in self.components),
         )
+
+    def _on_transport(self, event: zenoh.TransportEvent) -> None:
+        """Zenoh callback: a connection to a router opened or closed."""
+        if event.transport.whatami != zenoh.WhatAmI.ROUTER:
+            return
+        zid = str(event.transport.zid)
+        if event.kind == zenoh.SampleKind.PUT:
+            self._routers.add(zid)
+            if self._router_lost_at is not None:
+                self._router_back_at = self._monotonic()
+                self._router_lost_at = None
+                log.info("router %s connected: observations flow again", zid)
+        else:
+            self._routers.discard(zid)
+            if not self._routers:
+                self._router_lost_at = self._monotonic()
+                log.warning("no router: disconnected from router %s; observations are cached until it is back", zid)
+
+    def _blind_to_messages(self, component: MonitoredComponent) -> bool:
+        """Did this agent lack a router at any time since the component's last sample?
+
+        The messages on a component's topics reach the agent through the
+        router: counted over an interval without one, they say nothing of
+        the component (zero is not a hang).
+        """
+        return self._router_lost_at is not None or self._router_back_at > component.last_sample
 
     def _on_hint(self, component: MonitoredComponent, sample: zenoh.Sample) -> None:
         """Zenoh callback: queue a valid hint for the loop; count and log a bad one."""
@@ -331,10 +401,13 @@ class Agent:
             component.log_file.poll()
         if component.has_console:
             metrics["console_rate"] = component.console_rate.rate(component.console_lines(), elapsed)
-        if component.messages is not None:
-            metrics["msg_rate"] = component.message_rate.rate(component.messages.count, elapsed)
-        if component.inputs is not None:
-            metrics["input_rate"] = component.input_rate.rate(component.inputs.count, elapsed)
+        blind = self._blind_to_messages(component)
+        for name, counter, reader in (("msg_rate", component.messages, component.message_rate),
+                                      ("input_rate", component.inputs, component.input_rate)):
+            if counter is not None:
+                rate = reader.rate(counter.count, elapsed)  # read even when blind: the next interval starts now
+                if not blind:
+                    metrics[name] = rate
         return alive, metrics
 
     def prime(self) -> None:
@@ -440,12 +513,13 @@ class Agent:
                     component.name, component.seq, component.errors, component.skipped,
                     component.publish_failures, component.bad_hints.count,
                 )
-        if self._token is not None:
-            try:
-                self._token.undeclare()
-            except Exception as exc:
-                log.debug("undeclare of the liveliness token failed: %s", exc)
-            self._token = None
+        for what, entity in (("liveliness token", self._token), ("transport events listener", self._transport_events)):
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except Exception as exc:
+                    log.debug("undeclare of the %s failed: %s", what, exc)
+        self._token = self._transport_events = None
         self._selector.close()
         self._wake_reader.close()
         self._wake_writer.close()

@@ -276,6 +276,9 @@ class WatchView:
         self.asked = False
         #: when the agent of each robot that left was seen leaving (monotonic s)
         self.agents_left: dict[str, float] = {}
+        #: the routers this view's session is connected to, and since when it has none (monotonic s)
+        self.routers: set[str] = set()
+        self._router_lost: float | None = None
 
     def add(self, key: str, msg: Any, now: float) -> None:
         """A message on ``key`` arrived at ``now``."""
@@ -300,11 +303,23 @@ class WatchView:
             else:
                 self.agents_left[parsed.robot] = now
 
+    def router(self, zid: str, connected: bool, now: float) -> None:
+        """The connection to router ``zid`` opened or closed at ``now``."""
+        had = bool(self.routers)
+        (self.routers.add if connected else self.routers.discard)(zid)
+        if had and not self.routers:
+            self._router_lost = now
+        elif self.routers:
+            self._router_lost = None
+
     def status(self, now: float) -> str:
-        """One line: is the diagnoser there, and how old is what is shown."""
+        """One line: is the router there, is the diagnoser, and how old is what is shown."""
         limit = max([self.silent_after, *(3.0 * g for g in self._gaps)])
         age = None if self.arrived is None else max(0.0, now - self.arrived)
         shown = "" if age is None else f"; showing what it published {age:.0f} s ago"
+        if self._router_lost is not None:
+            # the diagnoser's token and every agent's left with the router: they say nothing of those
+            return f"disconnected: no router for {max(0.0, now - self._router_lost):.0f} s{shown}"
         if self.diagnoser is False:
             assert self._diagnoser_left is not None
             return f"diagnoser gone: it left {max(0.0, now - self._diagnoser_left):.0f} s ago{shown}"
@@ -370,10 +385,16 @@ def run_watch(args: argparse.Namespace) -> int:
         with lock:
             view.token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.monotonic())
 
+    def transport_event(event: Any) -> None:
+        if event.transport.whatami == zenoh.WhatAmI.ROUTER:
+            with lock:
+                view.router(str(event.transport.zid), event.kind == zenoh.SampleKind.PUT, time.monotonic())
+
     session = transport.session_from_args(args)
     try:
         agents = keys.ALL_AGENTS if args.robot == "*" else keys.agent_key(args.robot)
         subs = [
+            session.info.declare_transport_events_listener(transport_event, history=True),
             session.declare_subscriber(f"{keys.PREFIX}/{args.robot}/*/estimate", remember),
             session.declare_subscriber(f"{keys.PREFIX}/{args.robot}/state", remember),
             session.declare_subscriber(keys.FLEET_KEY, remember),

@@ -33,6 +33,10 @@ _RUST_LOCATION = re.compile(r"\s*\bat /\S+?\.rs:\d+\.?")
 _DEBUG_MESSAGE = re.compile(r'msg: "((?:[^"\\]|\\.)*)"')
 # "Can not create a new TCP listener bound to tcp/H:P: [H:P: Address already in use (os error 98) ...]"
 _LISTEN_FAILURE = re.compile(r"bound to (\S+?): \[.*?: (.+?) \(os error (\d+)\)")
+#: How a client or peer retries its router after losing it: zenoh's default
+#: backs off to 4 s, so a session came back up to 4 s after its router; at
+#: most 1 s here, so that delivery resumes within about a second.
+RECONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def zenoh_reason(exc: BaseException) -> str:
@@ -110,7 +114,7 @@ def make_config(
     listen: Sequence[str] | None = None,
     config_file: str | Path | None = None,
 ) -> zenoh.Config:
-    """A zenoh configuration: the file (if any), then mode, endpoints and scouting."""
+    """A zenoh configuration: the file (if any), then mode, endpoints, scouting and reconnection."""
     if config_file is not None:
         path = Path(config_file)
         if not path.exists():
@@ -121,9 +125,10 @@ def make_config(
             raise ConfigError(f"{path}: invalid zenoh configuration: {zenoh_reason(exc)}") from None
         # unset fields read as null, so only an explicit true/false counts as the file's choice
         scouting_from_file = json.loads(config.get_json("scouting/multicast/enabled")) is not None
+        retry_from_file = json.loads(config.get_json("connect/retry")) is not None
     else:
         config = zenoh.Config()
-        scouting_from_file = False
+        scouting_from_file = retry_from_file = False
     try:
         config.insert_json5("mode", json.dumps(mode))
         if connect is None and mode == "client" and config_file is None:
@@ -134,6 +139,8 @@ def make_config(
             config.insert_json5("listen/endpoints", json.dumps(list(listen)))
         if not scouting_from_file:
             config.insert_json5("scouting/multicast/enabled", "false")
+        if mode != "router" and not retry_from_file:
+            config.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
     except Exception as exc:
         problems = [p for e in connect or () if (p := endpoint_problem(e))]
         problems += [p for e in listen or () if (p := endpoint_problem(e, listen=True))]
@@ -201,7 +208,7 @@ def _open_failure(mode: str, config: zenoh.Config, exc: BaseException) -> str:
         found = [(e, *_why_unreachable(e)) for e in connect or [DEFAULT_ENDPOINT]]
         default = " (the default)" if connect == [DEFAULT_ENDPOINT] else ""
         where = "; ".join(f"{e}{default}: {why}" if why else e for e, why, _ in found)
-        return f"cannot connect to {where}; {found[0][2]}"
+        return f"no router at {where}; {found[0][2]}"
     listen = _endpoints(config, "listen")
     described = [f"{what} {', '.join(es)}" for what, es in (("connect", connect), ("listen", listen)) if es]
     return f"cannot open a zenoh {mode} session ({'; '.join(described) or 'no endpoints'}): {reason}"

@@ -117,6 +117,13 @@ class DiagnoserCollector(Collector):
             value=totals.seq_gaps,
         )
         yield CounterMetricFamily(
+            "qbfd_observations_missed",
+            "observations zenoh could not fetch again from their agent's cache (lost for good)",
+            value=c.missed,
+        )
+        yield GaugeMetricFamily("qbfd_router_connected", "1 while the diagnoser's session has a router", value=int(bool(service.routers)))
+        yield CounterMetricFamily("qbfd_router_losses", "times the diagnoser lost its last router", value=c.router_losses)
+        yield CounterMetricFamily(
             "qbfd_observation_resyncs", "streams of observations taken up again after being refused for a while",
             value=totals.resyncs,
         )

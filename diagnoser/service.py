@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable
 
 import zenoh
+from zenoh.ext import AdvancedSubscriber, HistoryConfig, Miss, RecoveryConfig, declare_advanced_subscriber
 
 from qbfd.common import keys
 from qbfd.common.errors import DecodeError, InvalidNameError
@@ -51,6 +52,25 @@ STATES_EVERY = 0.1
 UNDECLARE_SECONDS = 0.3
 
 
+def subscribe_observations(session: zenoh.Session, on_sample: Callable[[zenoh.Sample], Any]) -> AdvancedSubscriber:
+    """The subscriber of every agent's observations.
+
+    Zenoh's advanced subscriber delivers each agent publisher's samples in
+    order; it fetches those it missed (a gap in their sequence numbers, or a
+    heartbeat ahead of the last one received) from the publisher's cache,
+    and asks a publisher that appears, or appears again after an outage,
+    for all it cached. What can no longer be fetched is reported to its
+    sample miss listener.
+    """
+    return declare_advanced_subscriber(
+        session,
+        keys.ALL_OBS,
+        on_sample,
+        history=HistoryConfig(detect_late_publishers=True),
+        recovery=RecoveryConfig(heartbeat=True),
+    )
+
+
 @dataclass
 class ServiceCounters:
     received: int = 0
@@ -60,6 +80,10 @@ class ServiceCounters:
     mismatched_keys: int = 0  # payload names another robot/component than its key
     estimates_published: int = 0
     queries: int = 0
+    #: observations zenoh reported lost for good (not in their publisher's cache any more)
+    missed: int = 0
+    #: times the session lost its last router
+    router_losses: int = 0
     publish_errors: int = 0  # publications that raised: each is isolated from the others
 
 
@@ -105,6 +129,9 @@ class DiagnoserService:
         self.states: tuple[tuple[RobotState, ...], FleetState] | None = None
         self._stop: asyncio.Event | None = None
         self._declared: list[Any] = []
+        #: the routers this session is connected to (transport events), read by the metrics endpoint
+        self.routers: set[str] = set()
+        self._router_lost_at: float | None = None
 
     # --------------------------------------------------------- zenoh side
     def _enqueue(self, kind: str, key: Any, payload: bytes) -> None:
@@ -126,6 +153,15 @@ class DiagnoserService:
 
     def _on_observation(self, sample: zenoh.Sample) -> None:
         self._enqueue("obs", str(sample.key_expr), sample.payload.to_bytes())
+
+    def _on_miss(self, miss: Miss) -> None:
+        """Zenoh callback: observations its recovery could not fetch again; the engine counts them as seq gaps too."""
+        self.counters.missed += miss.nb
+
+    def _on_transport(self, event: Any) -> None:
+        if event.transport.whatami == zenoh.WhatAmI.ROUTER:
+            up = event.kind == zenoh.SampleKind.PUT
+            self._enqueue("router", str(event.transport.zid), b"1" if up else b"0")
 
     def _on_agent(self, sample: zenoh.Sample) -> None:
         alive = sample.kind == zenoh.SampleKind.PUT
@@ -248,7 +284,22 @@ class DiagnoserService:
                         self._errors("undeclare", "undeclaring the publisher of %s failed", k)
         self._dirty_states = True
 
+    def _router(self, zid: str, up: bool, now: float) -> None:
+        """A router connection opened or closed: while there is none, nothing comes in and nothing goes out."""
+        had = bool(self.routers)
+        (self.routers.add if up else self.routers.discard)(zid)
+        if had and not self.routers:
+            self.counters.router_losses += 1
+            self._router_lost_at = now
+            log.warning("no router: disconnected from router %s; components go STALE until it is back", zid)
+        elif up and not had and self._router_lost_at is not None:
+            log.info("router %s connected, %.1f s after the last one was lost", zid, now - self._router_lost_at)
+            self._router_lost_at = None
+
     def _handle(self, kind: str, key: str, payload: bytes, now: float) -> None:
+        if kind == "router":
+            self._router(key, payload == b"1", now)
+            return
         if kind == "agent":
             try:
                 parsed = keys.parse_key(key)
@@ -321,11 +372,12 @@ class DiagnoserService:
         trouble = c.dropped_queue_full + c.decode_errors + c.bad_keys + c.mismatched_keys + self.engine.refused_components
         totals = self.engine.counter_totals()
         gaps, errors = totals.seq_gaps, totals.plugin_errors
-        (log.warning if trouble or errors else log.info)(
+        (log.warning if trouble or errors or c.missed else log.info)(
             "%d components; received %d, dropped (queue full) %d, undecodable %d, bad keys %d, "
-            "key/payload mismatch %d, components refused %d, sequence gaps %d, plug-in errors %d, queries %d",
+            "key/payload mismatch %d, components refused %d, sequence gaps %d, missed (not recoverable) %d, "
+            "plug-in errors %d, queries %d, router losses %d",
             len(self.engine.components), c.received, c.dropped_queue_full, c.decode_errors, c.bad_keys,
-            c.mismatched_keys, self.engine.refused_components, gaps, errors, c.queries,
+            c.mismatched_keys, self.engine.refused_components, gaps, c.missed, errors, c.queries, c.router_losses,
         )
 
     async def _tick(self) -> None:
@@ -383,8 +435,11 @@ class DiagnoserService:
         self._wake = asyncio.Event()
         self._stop = asyncio.Event()
         s = self.session
+        observations = subscribe_observations(s, self._on_observation)
         self._declared = [
-            s.declare_subscriber(keys.ALL_OBS, self._on_observation),
+            s.info.declare_transport_events_listener(self._on_transport, history=True),
+            observations.sample_miss_listener(self._on_miss),
+            observations,
             s.liveliness().declare_subscriber(keys.ALL_AGENTS, self._on_agent, history=True),
             s.declare_queryable(f"{keys.PREFIX}/**", self._on_query),
             # last: whoever sees it (qbfd watch) may ask at once

@@ -117,7 +117,7 @@ def test_no_router_at_the_endpoint_says_so_and_how_to_start_one():
     """A client with nothing listening at its endpoint names it, says the connection was refused and how to start a router."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     err = refused(qbfd("get", "qbfd/fleet", "--connect", endpoint), 2,
-                  f"cannot connect to {endpoint}", "connection refused", f"qbfd router --listen {endpoint}")
+                  f"no router at {endpoint}", "connection refused", f"qbfd router --listen {endpoint}")
     no_rust(err)
     assert len(err.strip().splitlines()) == 1, err
 
