@@ -46,6 +46,8 @@ log = logging.getLogger("qbfd.diagnoser")
 
 #: A stop request ends the process within this long, under any load (see _ShutdownDeadline).
 SHUTDOWN_SECONDS = 1.5
+#: Observations of new components taken per pass of the intake, once the known ones are done.
+NEWCOMERS_PER_PASS = 100
 #: Robot and fleet states follow a change of level at most this often (and every slice anyway).
 STATES_EVERY = 0.1
 #: At most this long undeclaring publishers when stopping; the session's close takes the rest.
@@ -106,6 +108,8 @@ class DiagnoserService:
         self.engine.wall_offset = wall() - clock()
         self.counters = ServiceCounters()
         self._queue: deque[tuple[str, Any, bytes]] = deque()
+        #: observations of components not tracked yet, taken after the queue (see _drain)
+        self._newcomers: deque[tuple[str, Any, bytes]] = deque()
         self._queue_limit = self.settings.queue_size
         self._wake: asyncio.Event | None = None
         self._wake_pending = False
@@ -340,13 +344,23 @@ class DiagnoserService:
             handled = 0
             while self._queue:
                 kind, key, payload = self._queue.popleft()
-                try:
-                    self._handle(kind, key, payload, self.clock())
-                except Exception:  # one bad message never kills the service
-                    self._errors("handle", "while handling %s on %.200s", kind, key)
+                if kind == "obs" and self._new_component(key):
+                    # a component seen for the first time waits behind the known ones: a burst of
+                    # invented names costs their creation, which must not delay real estimates
+                    if len(self._newcomers) < self._queue_limit:
+                        self._newcomers.append((kind, key, payload))
+                    else:
+                        self.counters.dropped_queue_full += 1
+                    continue
+                self._handle_safely(kind, key, payload)
                 handled += 1
                 if handled % 2000 == 0:
                     await asyncio.sleep(0)  # let the ticker and shutdown run during a flood
+            for _ in range(min(NEWCOMERS_PER_PASS, len(self._newcomers))):
+                self._handle_safely(*self._newcomers.popleft())
+            if self._newcomers:
+                self._wake_set()  # the next ones in the next pass, after whatever came meanwhile
+                await asyncio.sleep(0)
             if self._dirty_states:
                 # at most every STATES_EVERY s: a flood of new components changes levels in every burst,
                 # and each publication of the states costs as much as the robots' components
@@ -362,6 +376,16 @@ class DiagnoserService:
                     self._emit_states(now)
                 except Exception:  # recombination trouble must not stop the intake
                     self._errors("states", "while publishing robot and fleet states")
+
+    def _new_component(self, key: str) -> bool:
+        parts = key.split("/")
+        return len(parts) == 4 and (parts[1], parts[2]) not in self.engine.components
+
+    def _handle_safely(self, kind: str, key: str, payload: Any) -> None:
+        try:
+            self._handle(kind, key, payload, self.clock())
+        except Exception:  # one bad message never kills the service
+            self._errors("handle", "while handling %s on %.200s", kind, key)
 
     def _states_due(self) -> None:
         self._states_wake = False

@@ -265,3 +265,40 @@ def test_a_stop_request_ends_the_process_after_the_deadline_and_a_second_one_at_
     assert exits == [0] and "still stopping 0.05 s after the stop request" in caplog.text
     deadline.request(signal.SIGINT)
     assert exits == [0, 0] and "a second SIGINT while stopping: exiting now" in caplog.text and stops == [True]
+
+
+def test_observations_of_known_components_go_before_those_of_new_ones():
+    """500 new names queued before one observation of a known component: its estimate is put first; the new ones
+    follow NEWCOMERS_PER_PASS at a time, all of them in the end."""
+    session = Session()
+    config = load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1})
+    service = DiagnoserService(session, config)
+
+    def put(component, seq):
+        obs = Observation(robot="r1", component=component, seq=seq, t=time.time(), interval=1.0, alive=True,
+                          metrics=NORMAL)
+        service._enqueue("obs", keys.obs_key("r1", component), encode(obs))
+
+    async def run():
+        service._loop = asyncio.get_running_loop()
+        service._wake, service._stop = asyncio.Event(), asyncio.Event()
+        task = asyncio.create_task(service._drain())
+        put("real", 0)
+        deadline = time.monotonic() + 5.0
+        while keys.estimate_key("r1", "real") not in service._latest and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)  # polled with the deadline
+        session.puts.clear()
+        for i in range(500):
+            put(f"ghost{i}", 0)
+        put("real", 1)
+        while len(service.engine.components) < 501 and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        service._stop.set()
+        service._wake.set()
+        await task
+
+    asyncio.run(run())
+    estimates = [k for k, _ in session.puts if k.endswith("/estimate")]
+    assert estimates[0] == keys.estimate_key("r1", "real")
+    assert len(service.engine.components) == 501
+    assert service_module.NEWCOMERS_PER_PASS < 500
