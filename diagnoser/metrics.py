@@ -137,7 +137,10 @@ class DiagnoserCollector(Collector):
         yield CounterMetricFamily(
             "qbfd_publish_errors", "publications that failed (each on its own: the others go on)", value=c.publish_errors
         )
-        yield GaugeMetricFamily("qbfd_queue_depth", "samples waiting between zenoh's threads and the loop", value=len(service._queue))
+        yield GaugeMetricFamily(
+            "qbfd_queue_depth", "samples waiting between zenoh's threads and the loop (new components' included)",
+            value=len(service._queue) + len(service._newcomers),
+        )
         yield CounterMetricFamily("qbfd_queue_dropped", "samples dropped because the queue was full", value=c.dropped_queue_full)
         yield GaugeMetricFamily("qbfd_components", "components tracked", value=len(engine.components))
         yield CounterMetricFamily(
