@@ -45,7 +45,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("qbfd.diagnoser")
 
 #: A stop request ends the process within this long, under any load (see _ShutdownDeadline).
-SHUTDOWN_SECONDS = 1.5
+SHUTDOWN_SECONDS = 1.0
 #: Observations of new components taken per pass of the intake, once the known ones are done.
 NEWCOMERS_PER_PASS = 100
 #: Robot and fleet states follow a change of level at most this often (and every slice anyway).
