@@ -13,11 +13,13 @@ for bin k = [a_k, b_k) of width w_k (an unbounded outer bin has one edge and
 the width of its inner neighbour, as in the disturbance model). Far inside a
 bin this is the bin's own density, so on clean data the variant behaves like
 the paper's filter; near an edge the evidence is shared between the two
-levels instead of flipping. An observation of two levels (one edge: a
-flag such as ``alive``, or a derived share or rate with a single threshold)
-has no bin width to measure noise by, so its reading is taken as its level,
-exactly as in the paper's filter. Filtering is otherwise the exact DBN
-filter.
+levels instead of flipping. Every observation is non-negative, so the
+lowest level (silence) spans [0, e_0) instead of borrowing its neighbour's
+width, which blurred silence into "low". An observation of two levels (one
+edge: a flag such as ``alive``, or a derived share or rate with a single
+threshold) has no bin width to measure noise by, so its reading is taken
+as its level, exactly as in the paper's filter. Filtering is otherwise the
+exact DBN filter.
 """
 
 from __future__ import annotations
@@ -51,6 +53,11 @@ class _SoftObservation:
         self.lower = np.concatenate([[-math.inf], edges])
         self.upper = np.concatenate([edges, [math.inf]])
         self.width = np.array([obs.bin_width(i) for i in range(k)])
+        if edges[0] > 0:
+            # every observation the agent sends or the diagnoser derives is a
+            # count, a rate or a share: none is negative, so the lowest level
+            # (silence) spans [0, e0), not a width borrowed from its neighbour
+            self.width[0] = float(edges[0])
         self.sigma = noise_scale * self.width / 2.0
         self.cpt_t = obs.cpt.T.copy()  # (K, S)
 
