@@ -432,8 +432,17 @@ def test_the_diagnoser_fetches_an_agents_cached_observations_through_the_list(de
         wait_for(lambda: cached() == [0, 1, 2, 3, 4], 15, "r1's five cached observations", interval=0.1)
         declared[0].put(encode(observation("r1", "cached", 5)))
         wait_for(lambda: cached() == [0, 1, 2, 3, 4, 5], 15, "r1's next observation, live")
+        # the publishers' liveliness tokens and heartbeats, by which the subscriber tells what it missed
+        heartbeats = Seen()
+        declared.append(diagnoser.declare_subscriber("qbfd/*/*/obs/@adv/pub/**", heartbeats))
+        wait_for(lambda: [k for k in heartbeats.keys() if k.startswith("qbfd/r1/cached/obs/@adv/pub/")], 10,
+                 "a heartbeat of r1's publisher")
+        publishers = {str(r.ok.key_expr).split("/@adv/")[0]
+                      for r in diagnoser.liveliness().get("qbfd/*/*/obs/@adv/pub/**", timeout=2.0) if r.ok}
+        assert "qbfd/r1/cached/obs" in publishers and "qbfd/r2/cached/obs" not in publishers, publishers
         fresh_estimates(deployment, time.monotonic())
         assert "qbfd/r2/cached/obs" not in seen.keys()
+        assert not [k for k in heartbeats.keys() if k.startswith("qbfd/r2/")]
     finally:
         for d in reversed(declared):
             d.undeclare()
