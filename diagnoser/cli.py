@@ -1,13 +1,15 @@
-"""``qbfd diagnoser`` / ``python -m qbfd.diagnoser`` (flags and start-up) and ``qbfd replay``."""
+"""``qbfd diagnoser`` / ``python -m qbfd.diagnoser`` (flags and start-up), ``qbfd baseline`` and ``qbfd replay``."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from pathlib import Path
 
-from qbfd.common import metrics, transport
+from qbfd.common import keys, metrics, transport
 from qbfd.common.argtypes import non_negative_seconds, seconds
+from qbfd.common.errors import InvalidNameError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,6 +21,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--stale-after", type=float, default=None, metavar="S", help="no evidence for S seconds: STALE (default: 3 x the agent's longest recent interval, at least 15)"
     )
+    state = parser.add_mutually_exclusive_group()
+    state.add_argument(
+        "--state-dir", metavar="DIR", type=Path, default=None,
+        help="keep baselines, models and beliefs in DIR/diagnoser.state across restarts "
+        "(default: $STATE_DIRECTORY, $XDG_STATE_HOME/qbfd or ~/.local/state/qbfd)",
+    )
+    state.add_argument("--no-state", action="store_true", help="keep nothing: every start warms up anew")
     metrics.add_arguments(parser, example_port=9464)
     transport.add_arguments(parser)
 
@@ -26,6 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from qbfd.diagnoser.config import load_config
     from qbfd.diagnoser.service import run_forever
+    from qbfd.diagnoser.state import FILE_NAME, default_state_dir
 
     config = load_config(
         args.config,
@@ -38,13 +48,61 @@ def run(args: argparse.Namespace) -> int:
     try:
         session = transport.session_from_args(args)
         try:
-            run_forever(session, config, metrics=server)
+            state_path = None if args.no_state else (args.state_dir or default_state_dir()) / FILE_NAME
+            run_forever(session, config, metrics=server, state_path=state_path)
         finally:
             session.close()
     finally:
         if server is not None:
             server.close()
     return 0
+
+
+def _component_target(text: str) -> tuple[str, str]:
+    """An argument type: ``ROBOT/COMPONENT``, two valid names (no wildcards)."""
+    robot, sep, component = text.partition("/")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected ROBOT/COMPONENT, got {text!r}")
+    try:
+        return keys.validate_name(robot, "robot"), keys.validate_name(component, "component")
+    except InvalidNameError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_baseline_arguments(parser: argparse.ArgumentParser) -> None:
+    """The actions of ``qbfd baseline``."""
+    sub = parser.add_subparsers(dest="baseline_command", metavar="ACTION")
+    sub.required = True
+    reset = sub.add_parser(
+        "reset",
+        help="learn a component's baseline again, e.g. one learned while it was failing",
+        description="Ask the running diagnoser to learn the baseline of ROBOT/COMPONENT again "
+        f"(a query on {keys.baseline_reset_key('ROBOT', 'COMPONENT')}). Its current model keeps "
+        "diagnosing meanwhile; the new warm-up learns only while that model reads no failure.",
+    )
+    reset.add_argument("target", type=_component_target, metavar="ROBOT/COMPONENT")
+    reset.add_argument("--timeout", type=seconds, default=5.0, metavar="S", help="wait this long for the diagnoser (default 5)")
+    transport.add_arguments(reset)
+
+
+def run_baseline(args: argparse.Namespace) -> int:
+    robot, component = args.target
+    key = keys.baseline_reset_key(robot, component)
+    session = transport.session_from_args(args)
+    try:
+        replies = list(session.get(key, timeout=args.timeout))
+        answers = [(r.ok is not None, (r.ok or r.err).payload.to_string()) for r in replies]
+    finally:
+        session.close()
+    if not answers:
+        print(f"qbfd baseline: no diagnoser answered {key} within {args.timeout:g} s", file=sys.stderr)
+        return 1
+    for ok, text in answers:
+        if ok:
+            print(text)
+        else:
+            print(f"qbfd baseline: {text}", file=sys.stderr)
+    return 0 if all(ok for ok, _ in answers) else 1
 
 
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:

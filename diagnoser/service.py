@@ -27,6 +27,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 import zenoh
@@ -36,6 +37,7 @@ from qbfd.common import keys
 from qbfd.common.errors import DecodeError, InvalidNameError
 from qbfd.common.logs import RateLimitedLog
 from qbfd.common.schema import Estimate, FleetState, RobotState, decode_observation_fast, encode
+from qbfd.diagnoser import state as state_file
 from qbfd.diagnoser.config import LoadedConfig
 from qbfd.diagnoser.engine import DiagnosisEngine
 
@@ -98,6 +100,7 @@ class DiagnoserService:
         config: LoadedConfig,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
+        state_path: Path | None = None,
     ):
         self.session = session
         self.config = config
@@ -133,6 +136,10 @@ class DiagnoserService:
         self.states: tuple[tuple[RobotState, ...], FleetState] | None = None
         self._stop: asyncio.Event | None = None
         self._declared: list[Any] = []
+        #: where the engine's components are saved and restored from (None: nowhere)
+        self.state_path = state_path
+        self._save_failures = 0
+        self._capture_cache = state_file.CaptureCache()
         #: the routers this session is connected to (transport events), read by the metrics endpoint
         self.routers: set[str] = set()
         self._router_lost_at: float | None = None
@@ -174,6 +181,15 @@ class DiagnoserService:
     def _on_query(self, query: zenoh.Query) -> None:
         """Runs on zenoh's threads: answer from the snapshots, never touch the engine."""
         self.counters.queries += 1
+        try:
+            reset = keys.parse_baseline_reset(str(query.key_expr))
+        except InvalidNameError as exc:
+            query.reply_err(f"a baseline reset names one component: {exc}".encode())
+            return
+        if reset is not None:
+            # answered by the loop, which owns the engine; the query stays open until then
+            self._enqueue("reset", query, "/".join(reset).encode())
+            return
         try:
             selector = zenoh.KeyExpr(str(query.key_expr))
             history = query.parameters.get("history")
@@ -300,7 +316,77 @@ class DiagnoserService:
             log.info("router %s connected, %.1f s after the last one was lost", zid, now - self._router_lost_at)
             self._router_lost_at = None
 
+    def _reset(self, query: zenoh.Query, target: str, now: float) -> None:
+        """A baseline reset asked for by a query: done on the loop, the reply says what was done."""
+        robot, component = target.split("/", 1)
+        try:
+            done = self.engine.reset_baseline(robot, component, now)
+            if done is None:
+                query.reply_err(f"no component {target} is known to the diagnoser".encode())
+            else:
+                query.reply(query.key_expr, done.encode())
+        finally:
+            query.drop()
+
+    # ------------------------------------------------------------- state
+    def _restore(self) -> None:
+        """Components back from the state file, their estimates published at once; a bad file is moved aside."""
+        path = self.state_path
+        if path is None or not path.exists():
+            return
+        started = time.monotonic()
+        try:
+            saved = state_file.load(path)
+        except state_file.StateError as exc:
+            try:
+                aside = state_file.move_aside(path)
+            except OSError as move_exc:
+                log.error("%s; cannot move it aside (%s): starting fresh", exc, move_exc)
+            else:
+                log.error("%s; moved to %s, starting fresh", exc, aside)
+            return
+        restored = state_file.restore(self.engine, saved, self.clock(), self.wall(), self._capture_cache)
+        for est in restored:
+            self._emit_estimate(est)
+        log.info(
+            "restored %d components from %s (saved %.1f s ago) in %.3f s",
+            len(restored), path, max(0.0, self.wall() - saved.written), time.monotonic() - started,
+        )
+
+    def _save(self, captured: list[dict[str, Any]], written: float) -> None:
+        """Encode and write a state captured on the loop (in a thread, or at shutdown)."""
+        assert self.state_path is not None
+        try:
+            state_file.write_atomic(self.state_path, state_file.encode(captured, written))
+        except Exception as exc:  # a full disk must not stop the diagnosis
+            self._save_failures += 1
+            if self._save_failures <= 3 or self._save_failures % 100 == 0:
+                log.error("cannot save the state to %s (%d failures): %s", self.state_path, self._save_failures, exc)
+
+    async def _persist(self) -> None:
+        assert self._stop is not None
+        pause = state_file.SAVE_EVERY
+        while not self._stop.is_set():
+            try:
+                await asyncio.wait_for(self._stop.wait(), timeout=pause)
+                return
+            except asyncio.TimeoutError:
+                pass
+            started = time.monotonic()
+            try:
+                captured = state_file.capture(self.engine, self.clock(), self._capture_cache)
+            except Exception:  # a bug, not the disk: the diagnosis goes on, the next save tries again
+                self._save_failures += 1
+                log.exception("cannot capture the state to save (%d failures)", self._save_failures)
+                continue
+            await asyncio.to_thread(self._save, captured, self.wall())
+            # a save that takes long (very many components) is made less often: at most 5 % of the time
+            pause = max(state_file.SAVE_EVERY, 20.0 * (time.monotonic() - started))
+
     def _handle(self, kind: str, key: str, payload: bytes, now: float) -> None:
+        if kind == "reset":
+            self._reset(key, payload.decode(), now)  # type: ignore[arg-type]
+            return
         if kind == "router":
             self._router(key, payload == b"1", now)
             return
@@ -458,6 +544,7 @@ class DiagnoserService:
         self._loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
         self._stop = asyncio.Event()
+        self._restore()  # before anything is declared: the first query is answered from it
         s = self.session
         observations = subscribe_observations(s, self._on_observation)
         self._declared = [
@@ -473,6 +560,8 @@ class DiagnoserService:
         if ready:
             ready()
         tasks = [asyncio.create_task(self._drain()), asyncio.create_task(self._tick())]
+        if self.state_path is not None:
+            tasks.append(asyncio.create_task(self._persist()))
         try:
             await self._stop.wait()
         finally:
@@ -480,6 +569,9 @@ class DiagnoserService:
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
+            if self.state_path is not None:
+                # first, while the stop deadline leaves time: what it learned since the last save
+                self._save(state_file.capture(self.engine, self.clock(), self._capture_cache), self.wall())
             for d in self._declared:
                 try:
                     d.undeclare()
@@ -532,11 +624,13 @@ class _ShutdownDeadline:
         os._exit(0)
 
 
-def run_forever(session: zenoh.Session, config: LoadedConfig, metrics: MetricsServer | None = None) -> None:
-    """Run until SIGINT/SIGTERM (the ``qbfd diagnoser`` command), exposed on ``metrics`` if given."""
+def run_forever(
+    session: zenoh.Session, config: LoadedConfig, metrics: MetricsServer | None = None, state_path: Path | None = None
+) -> None:
+    """Run until SIGINT/SIGTERM (the ``qbfd diagnoser`` command), exposed on ``metrics`` if given, saving to ``state_path``."""
 
     async def main() -> None:
-        service = DiagnoserService(session, config)
+        service = DiagnoserService(session, config, state_path=state_path)
         deadline = _ShutdownDeadline(service.stop)
         for sig in (signal.SIGINT, signal.SIGTERM):
             # signal.signal, not the loop's handler: its Python handler runs between two

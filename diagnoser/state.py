@@ -1,7 +1,7 @@
 """The diagnoser's state file: what it learned and believes, kept across restarts.
 
 The service saves the engine's components every :data:`SAVE_EVERY` seconds
-and when it stops, and restores them when it starts, so that a restart costs
+(less often when a save takes long: at most 5 % of the time) and when it stops, and restores them when it starts, so that a restart costs
 no warm-up and a failing component stays failing. The file is
 ``<state dir>/diagnoser.state`` (:func:`default_state_dir`), written
 atomically: a temporary file in the same directory, flushed to disk, renamed

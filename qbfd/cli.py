@@ -36,6 +36,7 @@ COMMANDS = [
     ("router", "qbfd.common.router", "open a Zenoh router in-process (default tcp/127.0.0.1:7447)"),
     ("agent", "qbfd.agent.cli", "sample component processes on this host and publish observations"),
     ("diagnoser", "qbfd.diagnoser.cli", "diagnose every component, publish estimates and robot/fleet state"),
+    ("baseline", "qbfd.diagnoser.cli:baseline_", "reset a component's learned baseline in the running diagnoser"),
     ("get", "qbfd.common.client:get_", "query estimates, robot or fleet state (zenoh get)"),
     ("watch", "qbfd.common.client:watch_", "live terminal view of the fleet"),
     ("record", "qbfd.common.record:record_", "write live observations to a trace file that replay reads"),

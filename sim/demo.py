@@ -230,7 +230,8 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"qbfd demo: router on {endpoint}; logs in {run_dir}", flush=True)
         children.start(
             "diagnoser",
-            ["diagnoser", "--connect", endpoint, "--warmup", str(args.warmup), "--log-level", "WARNING"],
+            # --no-state: each demo is scored from its own warm-up, not from what an earlier one learned
+            ["diagnoser", "--connect", endpoint, "--warmup", str(args.warmup), "--no-state", "--log-level", "WARNING"],
         )
         robots = [f"robot{i + 1}" for i in range(args.robots)]
         for i, robot in enumerate(robots):

@@ -244,3 +244,15 @@ def test_default_state_dir(monkeypatch, tmp_path):
     monkeypatch.setenv("XDG_STATE_HOME", "relative/dir")
     monkeypatch.setenv("HOME", str(tmp_path))
     assert state.default_state_dir() == tmp_path / ".local" / "state" / "qbfd"
+
+
+@pytest.mark.parametrize("target, says", [("r1", "expected ROBOT/COMPONENT"), ("r1/*", "'*'"), ("../x", "'..'")])
+def test_baseline_reset_takes_one_robot_and_component(target, says, capsys):
+    """`qbfd baseline reset` refuses anything but ROBOT/COMPONENT with two valid names, naming the problem."""
+    from qbfd.cli import build_parser
+
+    with pytest.raises(SystemExit) as exit_:
+        build_parser("baseline").parse_args(["baseline", "reset", target])
+    assert exit_.value.code == 2 and says in capsys.readouterr().err
+    args = build_parser("baseline").parse_args(["baseline", "reset", "r1/planner"])
+    assert args.target == ("r1", "planner")
