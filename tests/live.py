@@ -1,4 +1,4 @@
-"""Helpers for tests with real zenoh and real processes: a router on a free port, polling, subprocesses."""
+"""Helpers for tests with real zenoh and real processes: a router on a free port, polling, subprocesses, received estimates."""
 
 from __future__ import annotations
 
@@ -7,11 +7,14 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+from qbfd.common.schema import Estimate, decode
 from qbfd.common.transport import free_tcp_port, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,6 +50,28 @@ def client(endpoint: str) -> Iterator[Any]:
         yield session
     finally:
         session.close()
+
+
+@dataclass
+class Received:
+    """Every estimate a client receives, with its arrival time (monotonic s): a subscriber's callback."""
+
+    estimates: list[tuple[float, Estimate]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __call__(self, sample: Any) -> None:
+        est = decode(sample.payload.to_bytes(), "estimate")
+        with self.lock:
+            self.estimates.append((time.monotonic(), est))
+
+    def after(self, t: float, component: str | None = None) -> list[Estimate]:
+        """Those that arrived at or after ``t``, of one component or all, in order of arrival."""
+        with self.lock:
+            return [e for at, e in self.estimates if at >= t and component in (None, e.component)]
+
+    def arrivals(self, t: float) -> list[tuple[float, Estimate]]:
+        with self.lock:
+            return [(at, e) for at, e in self.estimates if at >= t]
 
 
 @contextmanager
