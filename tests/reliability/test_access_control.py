@@ -199,6 +199,27 @@ def fresh_estimates(deployment, since: float, n: int = 2) -> None:
              f"{n} fresh estimates of r1/worker from the diagnoser", interval=0.1)
 
 
+def agents_alive(deployment) -> set[str]:
+    """The agents' liveliness tokens a viewer's liveliness get finds, polled until robot r1's is among them.
+
+    Polled, not asked once: r1's token must show (the positive control), and
+    every answer on the way is kept, so that a forged token in any of them is seen.
+    """
+    found: set[str] = set()
+
+    def ask() -> bool:
+        replies = deployment["viewer"].liveliness().get(keys.ALL_AGENTS, timeout=2.0)
+        answer = {str(r.ok.key_expr) for r in replies if r.ok}
+        found.update(answer)
+        return "qbfd/r1/agent" in answer
+
+    try:
+        wait_for(ask, 15, "robot r1's agent token in a liveliness get", interval=0.2)
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}; the agent said: {deployment['outputs']['agent'].text()[-2000:]}") from None
+    return found
+
+
 def get_rows(deployment, selector: str) -> list[dict]:
     """``qbfd get --json`` as a viewer would run it."""
     done = qbfd("get", selector, "--json", "--zenoh-config", str(deployment["dir"] / "viewer.json5"),
@@ -216,10 +237,9 @@ def test_the_diagnosers_estimates_and_answers_reach_a_viewer(deployment, diagnos
     rows = get_rows(deployment, "qbfd/r1/worker/estimate")
     assert len(rows) == 1 and rows[0]["key"] == "qbfd/r1/worker/estimate" and rows[0]["message"] != FORGED, rows
     assert {r["key"] for r in get_rows(deployment, "qbfd/fleet")} == {"qbfd/fleet"}
+    assert agents_alive(deployment) == {"qbfd/r1/agent"}
     liveliness = deployment["viewer"].liveliness()
-    tokens = {str(r.ok.key_expr) for k in (keys.ALL_AGENTS, keys.DIAGNOSER_KEY) for r in liveliness.get(k, timeout=2.0)
-              if r.ok}
-    assert tokens == {"qbfd/r1/agent", "qbfd/diagnoser"}
+    wait_for(lambda: [r for r in liveliness.get(keys.DIAGNOSER_KEY, timeout=2.0) if r.ok], 15, "the diagnoser's token")
     watch = qbfd("watch", "--once", "--zenoh-config", str(deployment["dir"] / "viewer.json5"),
                  "--connect", deployment["endpoint"])
     assert watch.returncode == 0 and "worker" in watch.stdout, watch.stdout + watch.stderr
@@ -314,9 +334,8 @@ def test_robot_r1_cannot_forge_what_others_publish_or_answer(deployment, diagnos
         assert asked == [], f"queries reached agent-r1's queryables: {asked}"
         assert deployment["estimates"].forged() == []
         assert diagnoser_eyes.forged() == [], "r2's observation reached the diagnoser"
+        assert agents_alive(deployment) == {"qbfd/r1/agent"}
         assert "qbfd/r1/agent" in tokens.keys() and "qbfd/r2/agent" not in tokens.keys(), tokens.keys()
-        replies = viewer.liveliness().get(keys.ALL_AGENTS, timeout=2.0)
-        assert {str(r.ok.key_expr) for r in replies if r.ok} == {"qbfd/r1/agent"}
     finally:
         token_sub.undeclare()
         for d in declared:
@@ -380,8 +399,7 @@ def test_a_viewer_cannot_publish_or_answer(deployment, diagnoser_eyes):
         rows = get_rows(deployment, "qbfd/r1/worker/estimate")
         assert len(rows) == 1 and rows[0]["message"] != FORGED, rows
         assert asked == [] and deployment["estimates"].forged() == [] and diagnoser_eyes.forged() == []
-        replies = deployment["viewer"].liveliness().get(keys.ALL_AGENTS, timeout=2.0)
-        assert {str(r.ok.key_expr) for r in replies if r.ok} == {"qbfd/r1/agent"}
+        assert agents_alive(deployment) == {"qbfd/r1/agent"}
         token.undeclare()
         queryable.undeclare()
     finally:
