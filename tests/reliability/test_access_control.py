@@ -47,7 +47,7 @@ from tests.live import ROOT, debian_tool, stop_group, wait_for
 pytestmark = pytest.mark.slow
 
 SECURE = ROOT / "deploy" / "zenoh" / "secure"
-CLIENTS = ("diagnoser", "agent-r1", "agent-r2", "viewer")
+CLIENTS = ("diagnoser", "agent-r1", "agent-r2", "viewer", "operator")
 #: what every forged message carries, to be recognised wherever it arrives
 FORGED = "forged by the test"
 
@@ -243,6 +243,18 @@ def test_the_diagnosers_estimates_and_answers_reach_a_viewer(deployment, diagnos
     watch = qbfd("watch", "--once", "--zenoh-config", str(deployment["dir"] / "viewer.json5"),
                  "--connect", deployment["endpoint"])
     assert watch.returncode == 0 and "worker" in watch.stdout, watch.stdout + watch.stderr
+
+
+def test_only_an_operator_resets_a_baseline(deployment):
+    """`qbfd baseline reset r1/worker` as the operator is answered by the diagnoser; as a viewer it never reaches it."""
+    def reset(client: str) -> subprocess.CompletedProcess:
+        return qbfd("baseline", "reset", "r1/worker", "--timeout", "3", "--connect", deployment["endpoint"],
+                    "--zenoh-config", str(deployment["dir"] / f"{client}.json5"))
+
+    viewer = reset("viewer")
+    assert viewer.returncode == 1 and "no diagnoser answered" in viewer.stderr, viewer.stdout + viewer.stderr
+    operator = reset("operator")
+    assert operator.returncode == 0 and operator.stdout.strip(), operator.stdout + operator.stderr
 
 
 # ------------------------------------------------------------------ refused connections

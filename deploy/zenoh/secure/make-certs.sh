@@ -9,7 +9,7 @@
 #
 # usage: make-certs.sh [-n ROUTER_NAME]... DIR [CLIENT...]
 #   ROUTER_NAME  a host name or address clients connect to (default: localhost and 127.0.0.1)
-#   CLIENT       default: diagnoser agent-r1 agent-r2 viewer (an agent's name is agent-ROBOT)
+#   CLIENT       default: diagnoser agent-r1 agent-r2 viewer operator (an agent's name is agent-ROBOT)
 #
 # Private keys, passwords.txt and client configurations (they hold the password)
 # are made readable by their owner only: qbfd refuses to start with secrets
@@ -29,7 +29,7 @@ shift $((OPTIND - 1))
 [ $# -ge 1 ] || { echo "usage: $0 [-n ROUTER_NAME]... DIR [CLIENT...]" >&2; exit 2; }
 dir=$1
 shift
-[ $# -ge 1 ] || set -- diagnoser agent-r1 agent-r2 viewer
+[ $# -ge 1 ] || set -- diagnoser agent-r1 agent-r2 viewer operator
 names=${names# }
 [ -n "$names" ] || names="localhost 127.0.0.1"
 command -v openssl >/dev/null || { echo "$0: openssl is needed (apt-get install openssl)" >&2; exit 1; }
