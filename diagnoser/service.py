@@ -11,7 +11,7 @@ out of immutable snapshots).
 
 Published: ``qbfd/<robot>/<component>/estimate`` on every step,
 ``qbfd/<robot>/state`` and ``qbfd/fleet`` every slice and whenever a level
-or a detection changes (at most every :data:`STATES_EVERY` s), hints on
+or a detection changes (at most a third of the time, see :meth:`_drain`), hints on
 ``qbfd/<robot>/<component>/hint``.
 Queryable: every one of those keys (wildcards included) from the latest
 values; ``?history=N`` on estimate keys returns the last N estimates.
@@ -50,7 +50,8 @@ log = logging.getLogger("qbfd.diagnoser")
 SHUTDOWN_SECONDS = 1.0
 #: Observations of new components taken per pass of the intake, once the known ones are done.
 NEWCOMERS_PER_PASS = 100
-#: Robot and fleet states follow a change of level at most this often (and every slice anyway).
+#: Robot and fleet states follow a change of level at once, but never more than twice their cost, nor
+#: this long, after the last time (and every slice anyway).
 STATES_EVERY = 0.1
 #: At most this long undeclaring publishers when stopping; the session's close takes the rest.
 UNDECLARE_SECONDS = 0.3
@@ -131,6 +132,7 @@ class DiagnoserService:
         #: errors of periodic tasks, of publications and of handling messages, logged rate-limited
         self._errors = RateLimitedLog(log)
         self._states_at = -float("inf")  # when the intake last published the states
+        self._states_cost = 0.0  # how long that took, s
         self._states_wake = False  # a wake-up of the intake is due for them
         #: the robot and fleet states last published, read by the metrics endpoint's thread
         self.states: tuple[tuple[RobotState, ...], FleetState] | None = None
@@ -448,20 +450,24 @@ class DiagnoserService:
                 self._wake_set()  # the next ones in the next pass, after whatever came meanwhile
                 await asyncio.sleep(0)
             if self._dirty_states:
-                # at most every STATES_EVERY s: a flood of new components changes levels in every burst,
-                # and each publication of the states costs as much as the robots' components
+                # at once, unless the last publication ended less than twice its own cost ago (at most
+                # STATES_EVERY s): a flood of new components changes levels in every burst, and each
+                # publication of the states costs as much as the robots' components; so it takes at
+                # most a third of the loop's time
                 now = self.clock()
-                if now < self._states_at + STATES_EVERY:
+                due = self._states_at + min(STATES_EVERY, 2.0 * self._states_cost)
+                if now < due:
                     if not self._states_wake:
                         self._states_wake = True
                         assert self._loop is not None
-                        self._loop.call_later(self._states_at + STATES_EVERY - now, self._states_due)
+                        self._loop.call_later(due - now, self._states_due)
                     continue
-                self._states_at = now
                 try:
                     self._emit_states(now)
                 except Exception:  # recombination trouble must not stop the intake
                     self._errors("states", "while publishing robot and fleet states")
+                self._states_at = self.clock()
+                self._states_cost = self._states_at - now
 
     def _new_component(self, key: str) -> bool:
         parts = key.split("/")

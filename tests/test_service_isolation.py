@@ -25,7 +25,7 @@ from qbfd.common.schema import (
 )
 from qbfd.diagnoser import service as service_module
 from qbfd.diagnoser.config import load_config
-from qbfd.diagnoser.service import STATES_EVERY, DiagnoserService
+from qbfd.diagnoser.service import DiagnoserService
 
 NORMAL = {"cpu": 20.0, "memory": 30e6, "threads": 4.0, "msg_rate": 10.0, "console_rate": 2.0}
 
@@ -198,27 +198,35 @@ def test_an_unencodable_message_is_isolated(failing, monkeypatch):
     assert {keys.estimate_key("r2", "a"), keys.state_key("r2"), keys.FLEET_KEY} <= session.keys_put()
 
 
-def test_a_burst_of_new_components_publishes_the_states_at_most_every_states_every():
-    """50 new components, one every 10 ms: the states follow at most every STATES_EVERY s, and the last change
-    still reaches them soon after the burst (a wake-up is due, nothing waits for the next tick)."""
+def test_a_burst_of_level_changes_publishes_costly_states_at_most_a_third_of_the_time(monkeypatch):
+    """50 new components, one every 10 ms, states that take 20 ms to publish (a large robot): they are published
+    at most once per 3 x 20 ms, and the last change still reaches them soon after the burst. States that cost
+    nothing follow each change at once."""
     session = Session()
     config = load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1})
     service = DiagnoserService(session, config)  # real clocks: the intake's throttle runs on them
+    emitted: list[float] = []
+    real_emit = service._emit_states
 
-    async def run():
+    def costly_emit(now):
+        emitted.append(time.monotonic())
+        time.sleep(0.02)  # what recombining and encoding a robot of thousands of components takes
+        return real_emit(now)
+
+    async def run(n):
         service._loop = asyncio.get_running_loop()
         service._wake, service._stop = asyncio.Event(), asyncio.Event()
         task = asyncio.create_task(service._drain())
         start = time.monotonic()
-        for i in range(50):
-            obs = Observation(robot="r1", component=f"c{i}", seq=0, t=time.time(), interval=1.0, alive=True,
+        for i in range(n):
+            obs = Observation(robot="r1", component=f"c{n}-{i}", seq=0, t=time.time(), interval=1.0, alive=True,
                               metrics=NORMAL)
-            service._enqueue("obs", keys.obs_key("r1", f"c{i}"), encode(obs))
+            service._enqueue("obs", keys.obs_key("r1", f"c{n}-{i}"), encode(obs))
             await asyncio.sleep(0.01)  # the pace of the burst
         burst = time.monotonic() - start
         deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and len(decode_robot_state(
-                service._latest.get(keys.state_key("r1"), encode_empty())).components) < 50:
+        while time.monotonic() < deadline and (keys.state_key("r1") not in service._latest or len(
+                decode_robot_state(service._latest[keys.state_key("r1")]).components) < len(service.engine.components)):
             await asyncio.sleep(0.01)  # polled with the deadline
         settled = time.monotonic() - start - burst
         service._stop.set()
@@ -226,14 +234,14 @@ def test_a_burst_of_new_components_publishes_the_states_at_most_every_states_eve
         await task
         return burst, settled
 
-    def encode_empty():
-        return encode(RobotState(robot="r1", t=0.0, p_failure=0.0, level="STALE", detection="ok", components={},
-                                 failed=[], stale=[]))
-
-    burst, settled = asyncio.run(run())
-    published = sum(k == keys.state_key("r1") for k, _ in session.puts)
-    assert 1 <= published <= burst / STATES_EVERY + 2
-    assert settled < STATES_EVERY + 0.2
+    monkeypatch.setattr(service, "_emit_states", costly_emit)
+    burst, settled = asyncio.run(run(50))
+    assert 1 <= len(emitted) <= burst / (3 * 0.02) + 2
+    assert settled < 3 * 0.02 + 0.2
+    monkeypatch.setattr(service, "_emit_states", lambda now: emitted.append(time.monotonic()) or real_emit(now))
+    emitted.clear()
+    asyncio.run(run(20))
+    assert len(emitted) >= 15  # cheap: nearly every change at once
 
 
 def test_qbfd_watch_counts_robots_a_fleet_state_left_out_and_marks_none_of_them_left():
