@@ -85,11 +85,11 @@ class ServiceCounters:
     mismatched_keys: int = 0  # payload names another robot/component than its key
     estimates_published: int = 0
     queries: int = 0
+    publish_errors: int = 0  # publications that raised: each is isolated from the others
     #: observations zenoh reported lost for good (not in their publisher's cache any more)
     missed: int = 0
     #: times the session lost its last router
     router_losses: int = 0
-    publish_errors: int = 0  # publications that raised: each is isolated from the others
 
 
 class DiagnoserService:
