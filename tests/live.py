@@ -109,16 +109,24 @@ def stop_group(proc: subprocess.Popen, grace: float = 5.0) -> None:
 
 
 def debian_tool(binary: str, package: str) -> str:
-    """The path of ``binary``; Debian's ``package`` is installed with apt-get first when it is not on PATH.
+    """The path of ``binary``; Debian's ``package`` is installed first when it is not on PATH.
 
     The set-up installs what a test of a real third-party program needs, so
-    that it runs from a clean clone. Raises AssertionError (a failure, not a
-    skip) when it cannot be had: a missing program must not let its test
-    pass unseen.
+    that it runs from a clean clone, through the installer the workload suite
+    uses (:func:`qbfd.sim.workloads.base.ensure_debian`). Raises
+    AssertionError (a failure, not a skip) when it cannot be had: a missing
+    program must not let its test pass unseen.
     """
-    found = shutil.which(binary)
-    if found:
-        return found
+    from qbfd.sim.workloads.base import WorkloadError, ensure_debian
+
+    if shutil.which(binary) is None:
+        assert shutil.which("apt-get") and os.geteuid() == 0, (
+            f"this test needs Debian's {package}: run as root on Debian (apt-get install {package})"
+        )
+    try:
+        return ensure_debian(package, (binary,))
+    except WorkloadError as exc:
+        raise AssertionError(str(exc)) from None
     assert shutil.which("apt-get") and os.geteuid() == 0, (
         f"this test needs Debian's {package}: run as root on Debian (apt-get install {package})"
     )

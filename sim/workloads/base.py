@@ -70,12 +70,13 @@ def ensure_debian(package: str, patterns: tuple[str, ...]) -> str:
         if shutil.which("apt-get") is None:
             raise WorkloadError(f"{patterns[0]} is missing and there is no apt-get to install {package}")
         env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        lock = ["-o", "DPkg::Lock::Timeout=600"]  # another process may be installing at the same time
         if not _apt_updated:
             log.info("apt-get update (to install %s)", package)
-            _run_apt(["apt-get", "update"], env, package)
+            _run_apt(["apt-get", *lock, "update"], env, package)
             _apt_updated = True
         log.info("apt-get install %s", package)
-        _run_apt(["apt-get", "install", "-y", "--no-install-recommends", package], env, package)
+        _run_apt(["apt-get", *lock, "install", "-y", "--no-install-recommends", package], env, package)
         found = _find_binary(patterns)
         if not found:
             raise WorkloadError(f"installed {package}, but found none of {', '.join(patterns)}")
@@ -96,7 +97,8 @@ def _find_binary(patterns: tuple[str, ...]) -> str | None:
 
 
 def _run_apt(command: list[str], env: dict[str, str], package: str) -> None:
-    result = subprocess.run(command, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=900)
+    # a large package (a browser) takes a while on a slow mirror
+    result = subprocess.run(command, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=1800)
     if result.returncode != 0:
         tail = (result.stderr or result.stdout).strip().splitlines()[-3:]
         raise WorkloadError(f"{' '.join(command)} failed (exit {result.returncode}) for {package}: {' | '.join(tail)}")
