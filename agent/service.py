@@ -42,6 +42,7 @@ from qbfd.agent.selector import Resolution, Selector, own_lineage, resolve
 from qbfd.agent.supervisor import Child
 from qbfd.common.errors import DecodeError
 from qbfd.common.keys import agent_key, hint_key, obs_key
+from qbfd.common.logs import worth_logging
 from qbfd.common.schema import Hint, Observation, decode_hint, encode
 
 __all__ = ["Agent", "MonitoredComponent", "StopSignal", "stop_children"]
@@ -49,14 +50,8 @@ __all__ = ["Agent", "MonitoredComponent", "StopSignal", "stop_children"]
 log = logging.getLogger("qbfd.agent")
 
 # Errors of one component are logged in full the first few times, then
-# only every so often, so that a persistent fault cannot flood the log.
-_LOG_FIRST = 3
-_LOG_EVERY = 1000
-
-
-def _worth_logging(count: int) -> bool:
-    return count <= _LOG_FIRST or count % _LOG_EVERY == 0
-
+# only every so often (worth_logging), so that a persistent fault cannot
+# flood the log.
 
 #: Seconds of observations each publisher keeps for the diagnoser to fetch
 #: again after an outage of the router (or of this agent's link to it): a
@@ -341,7 +336,7 @@ class Agent:
         except Exception as exc:  # DecodeError for anything wrong with the payload; never let a callback raise
             component.bad_hints.add()
             count = component.bad_hints.count
-            if _worth_logging(count):
+            if worth_logging(count):
                 log.warning("component %s: bad hint ignored (%d so far): %s", component.name, count, exc)
             return
         self._hints.append((component, hint))
@@ -448,7 +443,7 @@ class Agent:
                 component.publisher.put(payload)
             except zenoh.ZError as exc:
                 component.publish_failures += 1
-                if _worth_logging(component.publish_failures):
+                if worth_logging(component.publish_failures):
                     log.warning(
                         "component %s: observation not published (%d so far): %s",
                         component.name, component.publish_failures, exc,
@@ -458,7 +453,7 @@ class Agent:
             # process that is still running. last_sample stays, so that the
             # next observation's interval and rates cover this one too.
             component.skipped += 1
-            if _worth_logging(component.skipped):
+            if worth_logging(component.skipped):
                 log.warning(
                     "component %s: sample skipped (%d so far): %s", component.name, component.skipped, exc
                 )
@@ -466,7 +461,7 @@ class Agent:
             return
         except Exception:  # isolation: one component must not stop the others
             component.errors += 1
-            if _worth_logging(component.errors):
+            if worth_logging(component.errors):
                 log.exception("component %s: sample failed (%d so far)", component.name, component.errors)
         component.last_sample = now
         component.next_due = now + component.rate.next_interval(now)
