@@ -16,7 +16,6 @@ replies).
 from __future__ import annotations
 
 import argparse
-import re
 import signal
 import sys
 import threading
@@ -41,9 +40,7 @@ def _observation_keys(text: str) -> str:
     try:
         key_expr = zenoh.KeyExpr(text)
     except zenoh.ZError as exc:
-        # zenoh's message ends with the Rust source location, of no use here
-        reason = re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(exc))
-        raise argparse.ArgumentTypeError(f"{text!r} is not a key expression: {reason}") from None
+        raise argparse.ArgumentTypeError(f"{text!r} is not a key expression: {transport.zenoh_reason(exc)}") from None
     if not key_expr.intersects(keys.ALL_OBS):
         raise argparse.ArgumentTypeError(
             f"{text!r} matches no observation key ({keys.PREFIX}/<robot>/<component>/obs); "
