@@ -21,7 +21,15 @@ class DecodeError(QbfdError, ValueError):
 
     This is the only error a decoder raises, whatever is wrong with the input
     (bad msgpack, wrong type, NaN, unknown schema version, oversize, ...).
+    ``reason`` says which, in one word a counter can be labelled with:
+    ``too_large``, ``not_msgpack``, ``bad_version`` or ``bad_field``.
     """
+
+    REASONS = ("too_large", "not_msgpack", "bad_version", "bad_field")
+
+    def __init__(self, message: str, reason: str = "bad_field"):
+        super().__init__(message)
+        self.reason = reason
 
 
 class ModelError(QbfdError, ValueError):

@@ -95,6 +95,13 @@ Text = Annotated[str, Field(min_length=1)]
 # hot path); _describe_one() turns their errors into messages saying NaN/inf.
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 NonNegativeFloat = Annotated[float, Field(allow_inf_nan=False, ge=0)]
+#: No count, rate or byte amount a 64-bit host measures comes near 2^64: a
+#: larger value is a forgery or a bug, never evidence.
+MAX_METRIC = float(2**64)
+MetricValue = Annotated[float, Field(allow_inf_nan=False, ge=0, le=MAX_METRIC)]
+#: No agent samples less than once an hour; a longer interval would put off staleness for ever.
+MAX_INTERVAL = 3600.0
+Interval = Annotated[float, Field(allow_inf_nan=False, ge=0, le=MAX_INTERVAL)]
 Probability = Annotated[float, Field(allow_inf_nan=False, ge=0, le=1)]
 Seq = Annotated[int, Field(ge=0, le=_MAX_UINT64)]
 
@@ -125,10 +132,10 @@ class Observation(_Message):
     component: ComponentName
     seq: Seq
     t: FiniteFloat
-    interval: NonNegativeFloat
+    interval: Interval
     alive: bool
     metrics: Annotated[
-        dict[MetricName, NonNegativeFloat], Field(max_length=MAX_METRICS)
+        dict[MetricName, MetricValue], Field(max_length=MAX_METRICS)
     ]
     #: Drawn at random when the agent starts: a different one means a new
     #: agent process, whose ``seq`` and ``t`` say nothing about the old one's.
@@ -294,7 +301,7 @@ def _lower_first(text: str) -> str:
 
 def _refuse_ext(code: int, data: bytes) -> None:
     raise DecodeError(
-        f"msgpack extension type {code} is not part of the qbfd schema"
+        f"msgpack extension type {code} is not part of the qbfd schema", "not_msgpack"
     )
 
 
@@ -303,9 +310,9 @@ def _unpack(data: Any) -> Any:
     try:
         size = memoryview(data).nbytes
     except TypeError:
-        raise DecodeError(f"expected bytes, got {type(data).__name__}") from None
+        raise DecodeError(f"expected bytes, got {type(data).__name__}", "not_msgpack") from None
     if size > MAX_MESSAGE_BYTES:
-        raise DecodeError(f"message of {size} bytes exceeds {MAX_MESSAGE_BYTES}")
+        raise DecodeError(f"message of {size} bytes exceeds {MAX_MESSAGE_BYTES}", "too_large")
     try:
         # No container or string can be longer than the message itself; the
         # limits make the unpacker refuse lying length headers before it
@@ -325,19 +332,19 @@ def _unpack(data: Any) -> Any:
         raise
     except msgpack.ExtraData as exc:
         raise DecodeError(
-            f"{len(exc.extra)} bytes of trailing data after the message"
+            f"{len(exc.extra)} bytes of trailing data after the message", "not_msgpack"
         ) from exc
     except msgpack.StackError as exc:
-        raise DecodeError("not valid msgpack: nested too deeply") from exc
+        raise DecodeError("not valid msgpack: nested too deeply", "not_msgpack") from exc
     except msgpack.FormatError as exc:
-        raise DecodeError("not valid msgpack: reserved format byte") from exc
+        raise DecodeError("not valid msgpack: reserved format byte", "not_msgpack") from exc
     except UnicodeDecodeError as exc:
-        raise DecodeError(f"string is not valid UTF-8: {exc.reason}") from exc
+        raise DecodeError(f"string is not valid UTF-8: {exc.reason}", "not_msgpack") from exc
     except (ValueError, TypeError, OverflowError, RecursionError, MemoryError) as exc:
         # msgpack signals truncation, bad map keys and limits with plain
         # ValueError; the rest guard against backend differences.
         reason = str(exc) or type(exc).__name__
-        raise DecodeError(f"not valid msgpack: {reason}") from exc
+        raise DecodeError(f"not valid msgpack: {reason}", "not_msgpack") from exc
 
 
 def _describe_one(error: Any) -> str:
@@ -388,10 +395,10 @@ def _decode(data: Any, model: type[_M]) -> _M:
     # The version decides how to read everything else, so check it first
     # and exactly: True == 1 and 1.0 == 1 in Python, not on the wire.
     if "v" not in obj:
-        raise DecodeError(f"{name}: v: missing schema version")
+        raise DecodeError(f"{name}: v: missing schema version", "bad_version")
     version = obj["v"]
     if type(version) is not int or version != SCHEMA_VERSION:
-        raise DecodeError(f"{name}: v: unknown schema version {_show(version)}")
+        raise DecodeError(f"{name}: v: unknown schema version {_show(version)}", "bad_version")
     try:
         return model.model_validate(obj)
     except ValidationError as exc:

@@ -102,7 +102,7 @@ class DiagnoserCollector(Collector):
         )
         refused = CounterMetricFamily("qbfd_observations_refused", "observations not used, by reason", labels=["reason"])
         for reason, count in (
-            ("undecodable", c.decode_errors),
+            *c.undecodable.items(),
             ("bad_key", c.bad_keys),
             ("key_mismatch", c.mismatched_keys),
             ("out_of_order", totals.out_of_order),

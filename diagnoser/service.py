@@ -26,7 +26,7 @@ import signal
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
@@ -35,7 +35,7 @@ from zenoh.ext import AdvancedSubscriber, HistoryConfig, Miss, RecoveryConfig, d
 
 from qbfd.common import keys
 from qbfd.common.errors import DecodeError, InvalidNameError
-from qbfd.common.logs import RateLimitedLog
+from qbfd.common.logs import RateLimitedLog, worth_logging
 from qbfd.common.schema import Estimate, FleetState, RobotState, decode_observation_fast, encode
 from qbfd.diagnoser import state as state_file
 from qbfd.diagnoser.config import LoadedConfig
@@ -80,7 +80,8 @@ def subscribe_observations(session: zenoh.Session, on_sample: Callable[[zenoh.Sa
 class ServiceCounters:
     received: int = 0
     dropped_queue_full: int = 0
-    decode_errors: int = 0
+    #: observations that did not decode, by DecodeError.reason
+    undecodable: dict[str, int] = field(default_factory=lambda: dict.fromkeys(DecodeError.REASONS, 0))
     bad_keys: int = 0
     mismatched_keys: int = 0  # payload names another robot/component than its key
     estimates_published: int = 0
@@ -90,6 +91,10 @@ class ServiceCounters:
     missed: int = 0
     #: times the session lost its last router
     router_losses: int = 0
+
+    @property
+    def decode_errors(self) -> int:
+        return sum(self.undecodable.values())
 
 
 class DiagnoserService:
@@ -411,9 +416,10 @@ class DiagnoserService:
         try:
             obs = decode_observation_fast(payload)
         except DecodeError as exc:
-            self.counters.decode_errors += 1
-            if self.counters.decode_errors <= 10 or self.counters.decode_errors % 1000 == 0:
-                log.warning("refused observation on %s (%d so far): %s", key, self.counters.decode_errors, exc)
+            undecodable = self.counters.undecodable
+            undecodable[exc.reason] = undecodable.get(exc.reason, 0) + 1
+            if worth_logging(self.counters.decode_errors):
+                log.warning("refused observation on %.200s (%d so far): %s", key, self.counters.decode_errors, exc)
             return
         if (obs.robot, obs.component) != (parsed.robot, parsed.component):
             # a payload must not speak for another component than its key

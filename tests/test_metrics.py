@@ -157,7 +157,7 @@ def test_diagnoser_exposition_matches_what_it_publishes_and_forgets_with_the_eng
                 feed(robot, comp, n, DEADLOCK if comp == "a" and step >= 6 else NORMAL)
                 seq[(robot, comp)] = n + 1
         feed("r2", "c", seq[("r2", "c")] + 4)  # four observations of c lost on the way
-        service._handle("obs", keys.obs_key("r1", "a"), b"\xc1", clock[0])  # undecodable
+        service._handle("obs", keys.obs_key("r1", "a"), b"\xc1", clock[0])  # not msgpack (a reserved byte)
         service._handle("obs", keys.obs_key("r1", "a"), encode(_observation("r1", "zzz", 99, NORMAL)), clock[0])
         service._handle("obs", "qbfd/r1/a/b/obs", b"", clock[0])  # not a key of ours
         feed("r1", "b", 0, t=1.0)  # older than what was seen (not a restart: its time is older too)
@@ -186,8 +186,8 @@ def test_diagnoser_exposition_matches_what_it_publishes_and_forgets_with_the_eng
         received = 12 * 3 + 1 + 4
         assert samples[("qbfd_observations_received_total", ())] == received
         refused = {dict(k)["reason"]: v for k, v in series(samples, "qbfd_observations_refused_total").items()}
-        assert refused == {"undecodable": 1, "key_mismatch": 1, "bad_key": 1, "out_of_order": 1, "too_many_components": 0,
-                           "future_time": 0, "seq_jump": 0}
+        assert refused == {"not_msgpack": 1, "too_large": 0, "bad_version": 0, "bad_field": 0, "key_mismatch": 1,
+                           "bad_key": 1, "out_of_order": 1, "too_many_components": 0, "future_time": 0, "seq_jump": 0}
         assert samples[("qbfd_observation_seq_gaps_total", ())] == 4
         # the first 2 of each component only go into its baseline; the 3rd completes it and, like every
         # later one, reaches a plug-in step

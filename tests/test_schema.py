@@ -12,7 +12,9 @@ from pydantic import ValidationError
 
 from qbfd.common.errors import DecodeError
 from qbfd.common.schema import (
+    MAX_INTERVAL,
     MAX_MESSAGE_BYTES,
+    MAX_METRIC,
     MAX_METRICS,
     Estimate,
     FleetState,
@@ -142,9 +144,9 @@ observations = st.builds(
     component=names,
     seq=seqs,
     t=finite,
-    interval=non_negative,
+    interval=st.floats(0, MAX_INTERVAL) | st.integers(0, int(MAX_INTERVAL)),
     alive=st.booleans(),
-    metrics=st.dictionaries(names, non_negative, max_size=MAX_METRICS),
+    metrics=st.dictionaries(names, st.floats(0, MAX_METRIC) | st.integers(0, 2**64 - 1), max_size=MAX_METRICS),
 )
 
 
@@ -390,6 +392,45 @@ def test_negative_interval_is_refused():
     assert "interval: input should be greater than or equal to 0, got float -0.1" in (
         refusal(observation_dict(interval=-0.1))
     )
+
+
+def test_metric_beyond_two_to_the_64_is_refused():
+    """No count, rate or byte amount comes near 2^64: 1e300 is a forgery, not evidence."""
+    assert "metrics.cpu: input should be less than or equal to" in refusal(observation_dict(metrics={"cpu": 1e300}))
+    decode_observation(msgpack.packb(observation_dict(metrics={"memory": 2**64 - 1})))
+
+
+def test_interval_beyond_an_hour_is_refused():
+    """An interval of more than an hour would put off staleness for ever."""
+    assert "interval: input should be less than or equal to 3600" in refusal(observation_dict(interval=1e300))
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b"\xc1", "not_msgpack"),
+        (b"\x81\xa1v", "not_msgpack"),  # truncated
+        (b"\x01\x02", "not_msgpack"),  # trailing data
+        (b"\xc4" + b"\x00" * (64 * 1024 + 10), "too_large"),
+        ("obs-v2", "bad_version"),
+        ("obs-no-v", "bad_version"),
+        ("obs-nan", "bad_field"),
+        ("obs-list", "bad_field"),
+        (b"\x05", "bad_field"),  # an int, not a map
+    ],
+)
+def test_each_refusal_says_its_reason(payload, reason):
+    """DecodeError.reason is what the diagnoser counts refusals by: one word per kind of bad input."""
+    if isinstance(payload, str):
+        payload = msgpack.packb({
+            "obs-v2": observation_dict(v=2),
+            "obs-no-v": {k: v for k, v in observation_dict().items() if k != "v"},
+            "obs-nan": observation_dict(metrics={"cpu": float("nan")}),
+            "obs-list": observation_dict(metrics=[1, 2]),
+        }[payload])
+    with pytest.raises(DecodeError) as caught:
+        decode_observation(payload)
+    assert caught.value.reason == reason
 
 
 def test_bool_metric_is_refused():

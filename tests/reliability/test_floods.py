@@ -1,0 +1,181 @@
+"""Floods against a real diagnoser on loopback: poison mixed into a valid stream.
+
+Poison: a test client puts one valid stream of observations twice, to a
+component ``clean`` and to a twin ``poisoned``, the same observation
+(healthy, then an endless loop, healthy, a crash, healthy again) back to back
+at 10 Hz; between them it puts 10,000 poison samples aimed at ``poisoned``:
+random bytes, wrong types, NaN and inf, huge numbers, wrong schema versions,
+messages over 64 KiB, wildcard keys and payloads that name another component
+than their key. What the test sent decides how many of each the diagnoser
+must count, by reason; the twin ``clean`` is the control: ``poisoned`` must
+get an estimate for every valid observation, and the same estimate as
+``clean`` for it.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import msgpack
+import pytest
+import zenoh
+
+from qbfd.common import keys
+from qbfd.common.errors import DecodeError
+from qbfd.common.schema import Estimate, decode_estimate
+from qbfd.common.transport import free_tcp_port
+from tests.live import client, qbfd_process, router, wait_for
+from tests.reliability.test_forgery import STEADY, metric, serving
+
+pytestmark = pytest.mark.slow
+
+ROBOT = "r1"
+RATE = 10.0  # valid observations per second and component
+POISON = 10_000
+HEALTHY = {"cpu": 3.0, "memory": 3.0e7, "threads": 4.0, "ctx_voluntary_rate": 50.0, "ctx_involuntary_rate": 2.0,
+           "threads_running": 0.0}
+LOOP = {"cpu": 99.0, "memory": 3.0e7, "threads": 4.0, "ctx_voluntary_rate": 0.0, "ctx_involuntary_rate": 100.0,
+        "threads_running": 1.0}
+#: (seconds, what) of the valid stream: warm-up and healthy, an endless loop, healthy, a crash, healthy
+SCHEDULE = [(8.0, "healthy"), (6.0, "loop"), (6.0, "healthy"), (6.0, "crash"), (8.0, "healthy")]
+
+
+def valid_observation(component: str, seq: int, phase: str, rng: random.Random) -> dict:
+    """One valid observation of ``phase``; the jitter is drawn by the caller, once for both twins."""
+    if phase == "crash":
+        metrics: dict[str, float] = {}
+    else:
+        base = HEALTHY if phase == "healthy" else LOOP
+        metrics = {k: v * rng.uniform(0.9, 1.1) for k, v in base.items()}
+    return dict(v=1, robot=ROBOT, component=component, seq=seq, t=time.time(), interval=1.0 / RATE,
+                alive=phase != "crash", metrics=metrics)
+
+
+def _not_msgpack(rng: random.Random) -> bytes:
+    """Random bytes that msgpack itself refuses (the oracle: msgpack.unpackb raises)."""
+    while True:
+        data = rng.randbytes(rng.randint(1, 200))
+        try:
+            msgpack.unpackb(data, raw=False, strict_map_key=True)
+        except Exception:
+            return data
+
+
+def poison_samples(rng: random.Random, n: int) -> list[tuple[str, bytes, str]]:
+    """``n`` poison samples as (key, payload, the reason the diagnoser must count), seeded, in random order."""
+    own = keys.obs_key(ROBOT, "poisoned")
+
+    def obs(**changes) -> dict:
+        return {**valid_observation("poisoned", 10**6, "healthy", rng), **changes}
+
+    kinds = [
+        lambda: (own, _not_msgpack(rng), "not_msgpack"),
+        lambda: (own, msgpack.packb(obs(seq=str(rng.randint(0, 99)))), "bad_field"),
+        lambda: (own, msgpack.packb(obs(metrics=[1.0, 2.0])), "bad_field"),
+        lambda: (own, msgpack.packb(obs(alive=1)), "bad_field"),
+        lambda: (own, msgpack.packb(obs(metrics={"cpu": rng.choice([math.nan, math.inf, -math.inf])})), "bad_field"),
+        lambda: (own, msgpack.packb(obs(t=math.nan)), "bad_field"),
+        lambda: (own, msgpack.packb(obs(metrics={"memory": 1e300})), "bad_field"),
+        lambda: (own, msgpack.packb(obs(interval=1e300)), "bad_field"),
+        lambda: (own, msgpack.packb(obs(seq=1e30)), "bad_field"),
+        lambda: (own, msgpack.packb(obs(robot="..")), "bad_field"),
+        lambda: (own, msgpack.packb(obs(t=1e300)), "future_time"),
+        lambda: (own, msgpack.packb(obs(v=rng.choice([0, 2, "1", True, 1.0]))), "bad_version"),
+        lambda: (own, msgpack.packb({k: v for k, v in obs().items() if k != "v"}), "bad_version"),
+        lambda: (own, msgpack.packb(obs(message="x" * (65 * 1024))), "too_large"),
+        lambda: (f"qbfd/{ROBOT}/*/obs", msgpack.packb(obs()), "bad_key"),
+        lambda: (f"qbfd/{ROBOT}/po$*/obs", msgpack.packb(obs()), "bad_key"),
+        lambda: ("qbfd/*/poisoned/obs", msgpack.packb(obs()), "bad_key"),
+        lambda: (own, msgpack.packb(obs(component="clean")), "key_mismatch"),
+        lambda: (own, msgpack.packb(obs(robot="r2")), "key_mismatch"),
+    ]
+    return [rng.choice(kinds)() for _ in range(n)]
+
+
+@dataclass
+class Heard:
+    """Estimates of r1's components as a viewer receives them, the first one per observation kept."""
+
+    first: dict[tuple[str, int], Estimate] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        try:  # a wildcard put of the poisoner reaches this subscriber too
+            est = decode_estimate(sample.payload.to_bytes())
+        except DecodeError:
+            return
+        if est.obs_seq is None:
+            return
+        with self.lock:
+            self.first.setdefault((est.component, est.obs_seq), est)
+
+    def of(self, component: str) -> dict[int, Estimate]:
+        with self.lock:
+            return {seq: est for (c, seq), est in self.first.items() if c == component}
+
+
+def test_ten_thousand_poison_samples_lose_nothing_valid_and_are_counted_by_reason(tmp_path):
+    config = tmp_path / "diagnoser.toml"
+    config.write_text("[diagnoser]\nwarmup = 2.0\n")
+    address = f"127.0.0.1:{free_tcp_port()}"
+    rng = random.Random(20261215)
+    poison = poison_samples(rng, POISON)
+    expected = Counter(reason for _, _, reason in poison)
+    stream = list(enumerate(phase for seconds, phase in SCHEDULE for _ in range(int(seconds * RATE))))
+    per_gap = POISON / (len(stream) - 1)
+    with router() as endpoint, qbfd_process(
+        "diagnoser", "--connect", endpoint, "--config", str(config), "--metrics", address, "--no-state",
+        "--log-level", "WARNING",
+    ), client(endpoint) as session:
+        wait_for(lambda: serving(address), 30, "the diagnoser's metrics endpoint", interval=0.2)
+        heard = Heard()
+        subscriber = session.declare_subscriber(f"qbfd/{ROBOT}/*/estimate", heard)
+        block = zenoh.CongestionControl.BLOCK  # the test's own puts must all arrive: it counts them
+        sent, start = 0.0, time.monotonic()
+        for i, (seq, phase) in enumerate(stream):
+            jitter = random.Random(seq)  # the same draw for both twins
+            for twin in ("clean", "poisoned"):
+                obs = valid_observation(twin, seq, phase, random.Random(jitter.random()))
+                session.put(keys.obs_key(ROBOT, twin), msgpack.packb(obs), congestion_control=block)
+            if i < len(stream) - 1:
+                upto = round((i + 1) * per_gap)
+                for key, payload, _ in poison[int(sent):upto]:
+                    session.put(key, payload, congestion_control=block)
+                sent = upto
+            # the pace of the publisher, not a synchronisation
+            time.sleep(max(0.0, start + (i + 1) / RATE - time.monotonic()))
+        last = stream[-1][0]
+        wait_for(lambda: last in heard.of("clean") and last in heard.of("poisoned"), 15,
+                 "the estimates of the last valid observation")
+        counted = {}
+
+        def all_counted() -> bool:
+            counted.update({r: metric(address, "qbfd_observations_refused_total", reason=r) for r in expected})
+            return all(counted[r] >= n for r, n in expected.items())
+
+        wait_for(all_counted, 15, "every poison sample counted", interval=0.2)
+        gaps = metric(address, "qbfd_observation_seq_gaps_total")
+        dropped = metric(address, "qbfd_queue_dropped_total")
+        subscriber.undeclare()
+
+    print(f"\n{POISON} poison samples, by reason: {dict(sorted(expected.items()))}")
+    assert counted == {r: float(n) for r, n in expected.items()}, "each poison sample counted once, under its reason"
+    assert gaps == 0 and dropped == 0
+    clean, poisoned = heard.of("clean"), heard.of("poisoned")
+    valid = {seq for seq, _ in stream}
+    assert set(poisoned) == valid and set(clean) == valid, "an estimate for every valid observation"
+    differ = [seq for seq in valid if (clean[seq].level, clean[seq].diagnosis) != (poisoned[seq].level,
+                                                                                 poisoned[seq].diagnosis)]
+    worst = max(abs(clean[s].p_failure - poisoned[s].p_failure) for s in valid)
+    print(f"valid observations {len(valid)} per twin; level or diagnosis differ on {len(differ)}; "
+          f"largest p_failure difference {worst:.2e}")
+    # the twins' observations arrive some µs apart, which the filter's prediction sees: nothing else may differ
+    assert worst < 0.01 and not differ
+    diagnosed = {poisoned[s].diagnosis for s in valid if poisoned[s].level == "ERROR"}
+    assert {"endless_loop", "crash"} <= diagnosed, "the stream's failures are diagnosed through the poison"
+
