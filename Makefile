@@ -8,6 +8,8 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
+BENCH_STAMP := $(VENV)/.installed-bench
+
 .PHONY: install test demo bench clean
 
 $(STAMP): pyproject.toml
@@ -26,8 +28,15 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m qbfd sim demo --duration $(DURATION)
 
-# speed, as ratios against a baseline measured side by side in the same run
-bench: $(STAMP)
+# what the benchmarks need beyond the suite's packages (pyproject.toml: bench)
+$(BENCH_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e '.[bench]'
+	touch $(BENCH_STAMP)
+
+# speed, as ratios against a baseline measured side by side in the same run;
+# figures in bench/results.json
+bench: $(BENCH_STAMP)
+	$(PY) -m qbfd.bench.filter
 	$(PY) -m qbfd.bench.diagnoser
 	$(PY) -m qbfd.bench.recombination
 	$(PY) -m qbfd.bench.receive
