@@ -86,9 +86,25 @@ class TransitionPower:
             np.all(np.abs(eigvals.imag) < 1e-12) and np.all(eigvals.real > 1e-12)
         )
         if self.fractional:
-            self._eigvals = eigvals.real
-            self._v = eigvecs.real
+            order = np.argsort(-eigvals.real)  # the unit eigenvalue first, equal ones side by side
+            self._eigvals = eigvals.real[order]
+            self._v = eigvecs.real[:, order]
             self._v_inv = np.linalg.inv(self._v)
+            self._v_t = np.ascontiguousarray(self._v.T)
+            # apply raises each distinct λ < 1 to the power once, as exp(x·ln λ)
+            # (numpy's exp is vectorised, its pow is not): causes with the same
+            # mtbf and mttr share an eigenvalue, and the unit one needs no power
+            self._runs: list[tuple[int, int]] = []  # eigenvalue indices [start, stop) sharing one λ < 1
+            start = 0
+            while start < len(order):
+                stop = start + 1
+                while stop < len(order) and self._eigvals[start] - self._eigvals[stop] <= 1e-14:
+                    stop += 1
+                if 1.0 - self._eigvals[start] > 1e-14:
+                    self._runs.append((start, stop))
+                start = stop
+            self._run_logs = np.log([self._eigvals[a] for a, _ in self._runs]).reshape(-1, 1)
+        self._work = np.empty(0)  # scratch of apply, grown to the largest batch seen
 
     def advance(self, belief: np.ndarray, slices: float, carry: float = 0.0) -> tuple[np.ndarray, float]:
         """``belief`` moved on by ``slices``; returns it and the fraction still to apply later.
@@ -96,7 +112,7 @@ class TransitionPower:
         The carry is always 0 when fractional powers exist.
         """
         if self.fractional:
-            # the same arithmetic as the batched form, so both agree to the last bit
+            # the same arithmetic as the batched form, so both agree to round-off
             return self.apply(belief[None, :], np.array([slices]))[0], 0.0
         total = carry + max(0.0, slices)
         whole = int(total)
@@ -114,15 +130,45 @@ class TransitionPower:
         m = np.clip(m, 0.0, None)
         return m / m.sum(axis=1, keepdims=True)
 
-    def apply(self, belief: np.ndarray, slices: np.ndarray) -> np.ndarray:
-        """Rows of ``belief`` (m, S) each advanced by its own number of slices (m,)."""
+    def apply(
+        self, belief: np.ndarray, slices: np.ndarray, out: np.ndarray | None = None, normalise: bool = True
+    ) -> np.ndarray:
+        """Rows of ``belief`` (m, S) each advanced by its own number of slices (m,).
+
+        ``out`` (m, S), not ``belief`` itself, spares an allocation. With
+        ``normalise=False`` the rows are clipped but left unnormalised (each
+        sums to 1 within the clipped negative entries): enough for a caller
+        that normalises after multiplying by a likelihood anyway.
+        """
         slices = np.asarray(slices, dtype=float)
         if not self.fractional:
             # whole slices only (no carry kept per row here): rounded
-            return np.stack([b @ np.linalg.matrix_power(self.transition, max(0, int(round(x)))) for b, x in zip(belief, slices)])
-        out = ((belief @ self._v) * self._eigvals[None, :] ** slices[:, None]) @ self._v_inv
-        out = np.clip(out, 0.0, None)
-        return out / out.sum(axis=1, keepdims=True)
+            moved = np.stack([b @ np.linalg.matrix_power(self.transition, max(0, int(round(x)))) for b, x in zip(belief, slices)])
+            if out is None:
+                return moved
+            out[...] = moved
+            return out
+        m, s = belief.shape
+        if out is None:
+            out = np.empty((m, s))
+        k = len(self._runs)
+        if self._work.size < (k + s) * m:
+            self._work = np.empty((k + s) * m)
+        # ((belief · V) ∘ λ^x) · V⁻¹, the (·, m) intermediates laid out so that
+        # every element-wise loop runs along m: numpy's loops over rows of S
+        # elements cost twice as much
+        powers = self._work[: k * m].reshape(k, m)
+        np.multiply(self._run_logs, slices, out=powers)
+        np.exp(powers, out=powers)
+        eigen = self._work[k * m : (k + s) * m].reshape(s, m)
+        np.matmul(self._v_t, belief.T, out=eigen)
+        for (start, stop), power in zip(self._runs, powers):
+            eigen[start:stop] *= power
+        np.matmul(eigen.T, self._v_inv, out=out)
+        np.maximum(out, 0.0, out=out)
+        if normalise:
+            out /= (out @ np.ones(s))[:, None]
+        return out
 
 
 class QbfdFilter:
@@ -198,14 +244,33 @@ class QbfdFilter:
         self.rejected_updates = 0
 
 
+#: Largest joint likelihood table of a batched filter, in bytes (see BatchedQbfdFilter).
+JOINT_TABLE_BYTES = 32 << 20
+
+
 class BatchedQbfdFilter:
     """Many components of the same model stepped at once with numpy.
 
     Evidence is given as bin indices, shape (m, O) in the order of
-    ``model.observations``, with -1 for a missing observation. The CPTs are
-    stacked into one gather table of shape (O, K_max + 1, S) whose last
-    "bin" is a row of ones, so a missing observation multiplies by 1 and one
-    fancy-indexing gather gives every likelihood factor.
+    ``model.observations``, with -1 for a missing observation. A bin must be
+    -1 or one its observation has (what :meth:`bins` and the observation's
+    own binning give): others are not checked, since checking would cost a
+    fifth of a step, and give wrong likelihoods or an IndexError.
+
+    The likelihood of a row's observations is one table lookup per group of
+    observations. Observations are grouped, in order, so that each group's
+    joint table, one row per combination of its bins and "missing"
+    (Π (K_i + 1) rows of S likelihoods, a missing observation's factor being
+    1), takes at most ``max_table_bytes``. A combination's row is
+    Σ (bin_i + 1)·stride_i, one integer product of the bins with the
+    strides. The generic model's ten observations make one table of 455,625
+    rows (18 MB); one lookup per component from it measured faster than two
+    from tables of 1,875 and 243 rows, and some forty times faster than ten
+    lookups and their product. A smaller limit saves memory where there are
+    many instances.
+
+    ``step`` keeps its scratch arrays between calls; an instance is not for
+    several threads at once.
 
     Attributes
     ----------
@@ -217,22 +282,37 @@ class BatchedQbfdFilter:
 
     MISSING = -1
 
-    def __init__(self, model: CompiledModel, n: int):
+    def __init__(self, model: CompiledModel, n: int, max_table_bytes: int = JOINT_TABLE_BYTES):
         self.model = model
         self.belief = np.tile(model.prior.astype(float), (n, 1))
         self.rejected_updates = np.zeros(n, dtype=np.int64)
-        n_obs = len(model.observations)
-        k_max = max((o.n_bins for o in model.observations), default=0)
-        table = np.ones((n_obs, k_max + 1, model.n_states))
+        s = model.n_states
+        max_rows = max_table_bytes // (8 * s)
+        groups: list[list[int]] = [[]]
+        size = 1
         for i, o in enumerate(model.observations):
-            table[i, : o.n_bins, :] = o.cpt.T
-            # bins an observation does not have are unreachable: its own
-            # binning never produces them
-        self._table = table
-        self._missing_bin = k_max
-        self._obs_index = np.arange(n_obs)
+            if groups[-1] and size * (o.n_bins + 1) > max_rows:
+                groups.append([])
+                size = 1
+            groups[-1].append(i)
+            size *= o.n_bins + 1
+        #: per group: the joint table (rows, S), the strides (O,) and their sum (slot = bin + 1)
+        self._lookups: list[tuple[np.ndarray, np.ndarray, int]] = []
+        for members in groups:
+            table = np.ones((1, s))
+            strides = np.zeros(len(model.observations), dtype=np.int64)
+            for i in members:
+                o = model.observations[i]
+                factors = np.vstack([np.ones(s), o.cpt.T])  # slot 0: missing, slot k + 1: bin k
+                table = (table[:, None, :] * factors[None, :, :]).reshape(-1, s)
+                strides[members[: members.index(i)]] *= o.n_bins + 1
+                strides[i] = 1
+            # C order: the transposed CPTs would leave each row's S values strided
+            self._lookups.append((np.ascontiguousarray(table), strides, int(strides.sum())))
         self._transition = model.transition.astype(float)
         self._power = TransitionPower(self._transition)
+        self._ones = np.ones(s)
+        self._work = np.empty(0)  # the posterior of step, grown to the largest batch seen
 
     @property
     def n(self) -> int:
@@ -253,22 +333,38 @@ class BatchedQbfdFilter:
 
         ``slices`` (m,) gives each row's elapsed time in slices (one each when None).
         """
-        sel = slice(None) if rows is None else rows
+        bins = np.asarray(bins)
+        belief = self.belief if rows is None else self.belief.take(rows, axis=0)
+        m, s = belief.shape
+        if not m:
+            return
+        if self._work.size < m * s:
+            self._work = np.empty(max(m, self.n) * s)
+        posterior = self._work[: m * s].reshape(m, s)
         if slices is None:
-            predicted = self.belief[sel] @ self._transition
+            np.matmul(belief, self._transition, out=posterior)
         else:
-            predicted = self._power.apply(self.belief[sel], slices)
-        gather = np.where(bins < 0, self._missing_bin, bins)
-        likelihood = self._table[self._obs_index, gather].prod(axis=1)  # (m, S)
-        posterior = predicted * likelihood
-        total = posterior.sum(axis=1, keepdims=True)
-        impossible = total[:, 0] <= IMPOSSIBLE_EVIDENCE
-        if impossible.any():
-            posterior[impossible] = predicted[impossible]
-            total[impossible] = predicted[impossible].sum(axis=1, keepdims=True)
-            idx = np.arange(self.n)[sel][impossible]
-            self.rejected_updates[idx] += 1
-        self.belief[sel] = posterior / total
+            # left unnormalised: dividing by the total below normalises it as well
+            self._power.apply(belief, slices, out=posterior, normalise=False)
+        for table, strides, offset in self._lookups:
+            combination = bins @ strides
+            combination += offset
+            posterior *= table.take(combination, axis=0)
+        total = posterior @ self._ones
+        if total.min() <= IMPOSSIBLE_EVIDENCE:  # only with zeros in hand-written CPTs
+            impossible = np.flatnonzero(total <= IMPOSSIBLE_EVIDENCE)
+            if slices is None:
+                predicted = belief[impossible] @ self._transition
+            else:
+                predicted = self._power.apply(belief[impossible], np.asarray(slices, dtype=float)[impossible])
+            posterior[impossible] = predicted
+            total[impossible] = predicted @ self._ones
+            self.rejected_updates[impossible if rows is None else np.asarray(rows)[impossible]] += 1
+        if rows is None:
+            np.divide(posterior, total[:, None], out=self.belief)
+        else:
+            posterior /= total[:, None]
+            self.belief[rows] = posterior
 
     def predict(self, rows: np.ndarray | None = None, slices: np.ndarray | None = None) -> None:
         """Predict-only step of ``rows``, one slice each or ``slices`` (m,) each."""

@@ -8,8 +8,9 @@ import warnings
 import numpy as np
 import pytest
 
+from qbfd.bench.filter import batched_posterior, draw_bins, failure_trace, generic_model, pgmpy_dbn, pgmpy_posterior
 from qbfd.common.compiled import CompiledModel
-from qbfd.diagnoser.dbn import BatchedQbfdFilter, QbfdFilter, decide
+from qbfd.diagnoser.dbn import BatchedQbfdFilter, QbfdFilter, TransitionPower, decide
 from tests.oracles import brute_force_posterior, forward_filter, random_compiled, random_evidence
 
 
@@ -60,35 +61,6 @@ def pgmpy_modules():
     return DynamicBayesianNetwork, DBNInference, TabularCPD
 
 
-def _pgmpy_dbn(raw: dict, modules):
-    """The same DBN in pgmpy: FT -> every O within a slice, FT_t-1 -> FT_t across slices.
-
-    Our first step predicts from the prior before using evidence, so pgmpy's
-    slice 0 carries the already predicted belief Tᵀ·prior as its CPD.
-    """
-    DynamicBayesianNetwork, _, TabularCPD = modules
-    n = len(raw["states"])
-    trans = np.array(raw["transition"])
-    first = np.array(raw["prior"]) @ trans
-    dbn = DynamicBayesianNetwork()
-    edges = [(("FT", 0), ("FT", 1))]
-    for o in raw["observations"]:
-        edges += [(("FT", 0), (o["name"], 0)), (("FT", 1), (o["name"], 1))]
-    dbn.add_edges_from(edges)
-    cpds = [
-        TabularCPD(("FT", 0), n, first.reshape(n, 1)),
-        TabularCPD(("FT", 1), n, trans.T, evidence=[("FT", 0)], evidence_card=[n]),
-    ]
-    for o in raw["observations"]:
-        cpt = np.array(o["cpt"])
-        k = cpt.shape[1]
-        for t in (0, 1):
-            cpds.append(TabularCPD((o["name"], t), k, cpt.T, evidence=[("FT", t)], evidence_card=[n]))
-    dbn.add_cpds(*cpds)
-    dbn.initialize_initial_state()
-    return dbn
-
-
 @pytest.mark.parametrize("seed", range(4))
 def test_filter_matches_pgmpy_dbn_inference(seed, pgmpy_modules):
     """Each slice's belief equals pgmpy's forward inference, queried one time slice per call."""
@@ -103,7 +75,7 @@ def test_filter_matches_pgmpy_dbn_inference(seed, pgmpy_modules):
     beliefs = _run(model, evidence)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        inference = DBNInference(_pgmpy_dbn(raw, pgmpy_modules))
+        inference = DBNInference(pgmpy_dbn(model))  # FT -> every O within a slice, FT_t-1 -> FT_t across
         edges = {o["name"]: o["edges"] for o in raw["observations"]}
         pg_evidence = {}
         for t in range(steps):
@@ -189,3 +161,87 @@ def test_batched_filter_agrees_with_single_filters(seed):
             singles[r].predict()
     np.testing.assert_allclose(batch.belief, np.array([s.belief for s in singles]), rtol=0, atol=1e-12)
     np.testing.assert_allclose(batch.p_failure(), 1 - np.array([s.belief[0] for s in singles]), atol=1e-12)
+
+
+def _evidence(model: CompiledModel, bins) -> dict[str, float]:
+    """Readings that fall into ``bins`` (-1: left out): an edge belongs to the bin above it."""
+    out = {}
+    for o, b in zip(model.observations, bins):
+        if b >= 0:
+            out[o.name] = float(o.edges[b - 1]) if b > 0 else float(o.edges[0]) - 1.0
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("table_bytes", [1, 2000, 32 << 20])
+def test_batched_filter_with_rows_and_elapsed_times_matches_single_filters(seed, table_bytes):
+    """Random rows, per-row elapsed times and missing observations: each row equals its own QbfdFilter.
+
+    ``table_bytes`` makes one lookup table per observation, a few, or one for all.
+    """
+    rng = random.Random(seed)
+    if seed == 0:
+        model = generic_model()
+    else:
+        model = CompiledModel.from_dict(random_compiled(rng, n_states=rng.randint(2, 6), n_obs=rng.randint(1, 6)))
+    assert TransitionPower(model.transition).fractional  # else the batch rounds where a single filter carries
+    n = 60
+    batch = BatchedQbfdFilter(model, n, max_table_bytes=table_bytes)
+    singles = [QbfdFilter(model) for _ in range(n)]
+    nprng = np.random.default_rng(seed)
+    for step in range(25):
+        rows = None if step % 5 == 0 else np.sort(nprng.choice(n, size=nprng.integers(1, n), replace=False))
+        picked = np.arange(n) if rows is None else rows
+        slices = None if step % 3 == 0 else nprng.uniform(0.0, 6.0, len(picked))
+        bins = draw_bins(model, nprng.integers(0, model.n_states, len(picked)), nprng, p_missing=0.3)
+        batch.step(bins, rows, slices)
+        for j, r in enumerate(picked):
+            singles[r].step(_evidence(model, bins[j]), 1.0 if slices is None else float(slices[j]))
+    np.testing.assert_allclose(batch.belief, np.array([f.belief for f in singles]), rtol=0, atol=1e-12)
+    assert np.allclose(batch.belief.sum(axis=1), 1.0, atol=1e-12)
+
+
+def test_batched_impossible_evidence_is_counted_per_row():
+    """Impossible evidence in some rows of a batch keeps their predicted belief and counts them; the others update."""
+    raw = random_compiled(random.Random(3), 3, 2)
+    raw["observations"][0]["cpt"] = [[1.0] + [0.0] * len(raw["observations"][0]["edges"])] * 3
+    model = CompiledModel.from_dict(raw)
+    batch = BatchedQbfdFilter(model, 4)
+    singles = [QbfdFilter(model) for _ in range(4)]
+    rows, slices = np.array([0, 2, 3]), np.array([0.5, 1.0, 2.5])
+    top = len(raw["observations"][0]["edges"])  # zero likelihood under every state
+    bins = np.array([[top, 0], [0, 1], [top, -1]])
+    batch.step(bins, rows, slices)
+    for r, x, b in zip(rows, slices, bins):
+        singles[r].step(_evidence(model, b), x)
+    assert batch.rejected_updates.tolist() == [1, 0, 0, 1] == [f.rejected_updates for f in singles]
+    np.testing.assert_allclose(batch.belief, np.array([f.belief for f in singles]), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_batched_filter_on_the_generic_model_matches_pgmpy(seed, pgmpy_modules):
+    """On the compiled generic model, a trace that turns from ok to a failure: pgmpy's posterior, to 1e-9."""
+    _, DBNInference, _ = pgmpy_modules
+    model = generic_model()
+    rng = np.random.default_rng(seed)
+    trace = failure_trace(model, 6, 1 + seed, rng)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        inference = DBNInference(pgmpy_dbn(model))
+    expected = pgmpy_posterior(inference, model, trace)
+    for elapsed in (False, True):
+        np.testing.assert_allclose(batched_posterior(model, trace, elapsed), expected, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_rows_advanced_by_fractional_slices_are_rows_of_the_clipped_power(seed):
+    """A certain state advanced by x slices is that row of T^x, negative entries clipped: a distribution."""
+    rng = random.Random(seed)
+    model = generic_model() if seed == 0 else CompiledModel.from_dict(random_compiled(rng, rng.randint(2, 6), 1))
+    power = TransitionPower(model.transition)
+    s = model.n_states
+    for x in (0.3, 0.5, 2.7, 40.0):
+        rows = power.apply(np.eye(s), np.full(s, x))
+        assert (rows >= 0).all()
+        np.testing.assert_allclose(rows.sum(axis=1), 1.0, atol=1e-14)
+        np.testing.assert_allclose(rows, power.matrix(x), rtol=0, atol=1e-12)
