@@ -112,8 +112,8 @@ class NumpyFloor:
     def __init__(self, model: CompiledModel, bins: np.ndarray):
         self.belief = np.tile(model.prior, (len(bins), 1))
         self.transition = model.transition
-        distinct, self.index = np.unique(bins, axis=0, return_inverse=True)
-        self.index = self.index.reshape(-1)
+        distinct, index = np.unique(bins, axis=0, return_inverse=True)
+        self.index = index.reshape(-1)
         self.likelihood = np.ones((len(distinct), model.n_states))
         for i, o in enumerate(model.observations):
             present = distinct[:, i] >= 0
