@@ -14,7 +14,7 @@ import sys
 
 from qbfd.common import logs, metrics, transport
 from qbfd.common.errors import QbfdError
-from qbfd.common.argtypes import seconds
+from qbfd.common.argtypes import non_negative_seconds, seconds
 
 __all__ = ["add_arguments", "run"]
 
@@ -58,7 +58,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         )
     rate = parser.add_argument_group("sampling")
     rate.add_argument("--min-interval", metavar="S", type=seconds, default=None, help="fastest sampling interval (default 1.0)")
-    rate.add_argument("--max-interval", metavar="S", type=seconds, default=None, help="slowest sampling interval (default 5.0)")
+    rate.add_argument("--max-interval", metavar="S", type=seconds, default=None, help="slowest sampling interval (default 2.0)")
+    rate.add_argument(
+        "--fast-check", metavar="S", type=non_negative_seconds, default=None,
+        help="period of the quick readings between samples that publish a change at once (default 0.25; 0: off)",
+    )
     # short forms of --log-level (qbfd.common.logs), which every command takes
     output = parser.add_mutually_exclusive_group()
     output.add_argument("-v", "--verbose", dest="log_level", action="store_const", const="DEBUG",
@@ -127,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
                 logs=args.log,
                 min_interval=args.min_interval,
                 max_interval=args.max_interval,
+                fast_check=args.fast_check,
             )
             # Children first: their pre-exec hook (death signal) is only safe
             # while this process has one thread, i.e. before zenoh starts.

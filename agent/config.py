@@ -8,6 +8,7 @@ the default shown)::
     max_interval = 2.0      # slowest sampling, seconds (while all is steady)
     threshold = 0.25        # relative change of a metric that counts as a change
     growth = 1.5            # factor the interval grows by per steady sample
+    fast_check = 0.25       # seconds between quick readings between samples (0: off)
     grace_period = 5.0      # seconds between SIGTERM and SIGKILL of supervised children
 
     [floors]                # absolute changes below which a metric is steady
@@ -25,8 +26,8 @@ the default shown)::
 
 Each component has exactly one of ``watch`` and ``exec``. Flags add to the
 file: ``--watch``/``--exec``/``--log NAME=...`` set that field of component
-NAME, ``--topic NAME=KEY`` adds a topic and ``--input NAME=KEY`` an input, ``--robot``, ``--min-interval`` and
-``--max-interval`` replace the file's value. An error names where the bad
+NAME, ``--topic NAME=KEY`` adds a topic and ``--input NAME=KEY`` an input, ``--robot``, ``--min-interval``,
+``--max-interval`` and ``--fast-check`` replace the file's value. An error names where the bad
 value came from (the file or the flag), the field and the value.
 """
 
@@ -50,6 +51,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from qbfd.agent.fastcheck import FastPolicy
 from qbfd.agent.rate import RatePolicy
 from qbfd.agent.selector import Selector
 from qbfd.common.errors import ConfigError, InvalidNameError
@@ -178,6 +180,8 @@ class AgentConfig(BaseModel):
     max_interval: PositiveSeconds = 2.0
     threshold: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.25
     growth: Annotated[float, Field(gt=1, allow_inf_nan=False)] = 1.5
+    #: seconds between two quick readings of a component between its samples; 0 turns them off
+    fast_check: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.25
     grace_period: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 5.0
     floors: dict[MetricName, Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(default_factory=dict)
     components: Annotated[
@@ -202,6 +206,10 @@ class AgentConfig(BaseModel):
             growth=self.growth,
             floors=dict(self.floors),
         )
+
+    def fast_policy(self) -> FastPolicy | None:
+        """The fast check's settings; None when ``fast_check`` is 0 (off)."""
+        return FastPolicy(period=self.fast_check) if self.fast_check > 0 else None
 
 
 # ------------------------------------------------------------------ loading
@@ -258,6 +266,7 @@ def load_config(
     logs: Sequence[tuple[str, str]] = (),
     min_interval: float | None = None,
     max_interval: float | None = None,
+    fast_check: float | None = None,
 ) -> AgentConfig:
     """The agent's configuration: the file at ``path`` (if any), then the flags.
 
@@ -313,6 +322,7 @@ def load_config(
         ("robot", "--robot", robot),
         ("min_interval", "--min-interval", min_interval),
         ("max_interval", "--max-interval", max_interval),
+        ("fast_check", "--fast-check", fast_check),
     ):
         if value is not None:
             data[field] = value

@@ -58,6 +58,11 @@ class AgentCollector(Collector):
 _PER_COMPONENT: tuple[tuple[str, str, Callable[[MonitoredComponent, float], float]], ...] = (
     ("qbfd_agent_samples_total", "observations taken and handed to zenoh (or tried to)", lambda c, _: c.seq),
     (
+        "qbfd_agent_early_samples_total",
+        "of those, samples taken at once because a fast check saw a change",
+        lambda c, _: c.early_samples,
+    ),
+    (
         "qbfd_agent_publish_failures_total",
         "observations whose put raised (the diagnoser sees a seq gap)",
         lambda c, _: c.publish_failures,

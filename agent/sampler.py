@@ -37,15 +37,16 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
+from qbfd.agent.fastcheck import QuickReading
 from qbfd.agent.procfs import CLOCK_TICKS, PAGE_SIZE, ProcessFiles, ProcessGone, Procfs, ProcStat
 from qbfd.agent.selector import Resolution
 from qbfd.agent.sockets import SocketFiles, SocketTotals, TcpTables, socket_metrics
 from qbfd.agent.threads import CATEGORIES, ThreadFiles, ThreadSample, switch_rates, thread_shares
 
-__all__ = ["PROCESS_METRICS", "ProcessWatch", "Reading", "Unreadable", "rates"]
+__all__ = ["PROCESS_METRICS", "QUICK_MAX_THREADS", "ProcessWatch", "Reading", "Unreadable", "rates"]
 
 log = logging.getLogger("qbfd.agent")
 
@@ -69,6 +70,10 @@ PROCESS_METRICS = (
     "connections_served",
     "requests_unanswered",
 )
+#: A quick reading (the fast check's) reads the switch counts of at most this many
+#: threads, the lowest thread ids: each costs a few µs, and a deadlock or a
+#: loop stops the switches of the main thread and the oldest ones too.
+QUICK_MAX_THREADS = 32
 # A process with no thread examined yet: every thread found later is new.
 _NO_THREADS = ThreadSample(0, {}, 0, 0, {})
 
@@ -206,6 +211,10 @@ class ProcessWatch:
         # whether "nothing matches" was said since the last match, and whether anything ever matched
         self._said_none = False
         self._matched = False
+        # the quick readings' switch counts per thread, and their
+        # cumulative increase since the process was found
+        self._quick_switches: dict[int, int] = {}
+        self._quick_switches_total = 0
         #: pid of the watched process, None while none is
         self.pid: int | None = None
 
@@ -246,6 +255,7 @@ class ProcessWatch:
             self._sockets = SocketFiles(f"{self._procfs.root}/{oldest.pid}", self._tcp_tables)
         self.pid = oldest.pid
         self._start_ticks = oldest.start_ticks
+        self._quick_switches, self._quick_switches_total = {}, 0
         log.info("component %s: watching pid %d (%s)", self.component, oldest.pid, oldest.comm)
         self._previous = None
         if self._last_sample is not None and self._started_since(oldest, now - self._last_sample):
@@ -353,6 +363,38 @@ class ProcessWatch:
             self._previous = reading
             return True, metrics
         return False, {}
+
+    def quick_reading(self, now: float, counts: Mapping[str, int] | None = None) -> QuickReading | None:
+        """The cheap counters of the watched process at ``now``, for the fast check (:mod:`.fastcheck`).
+
+        Reads ``stat`` and the switch counts of up to :data:`QUICK_MAX_THREADS`
+        threads (:meth:`ThreadFiles.switch_counts`) through files kept open, nothing else; ``counts``
+        (the message and console counts, the caller's) are added. None when no process is
+        watched or it is gone (exited, a zombie): the next :meth:`sample`
+        says which and finds its successor. Raises :class:`Unreadable` when
+        it is there but cannot be read.
+        """
+        files = self._files
+        if files is None or self.pid is None:
+            return None
+        try:
+            stat = files.stat()
+        except ProcessGone:
+            return None
+        except OSError as exc:
+            raise Unreadable(f"pid {self.pid} cannot be read ({exc.strerror or exc})") from None
+        counts = {**(counts or {}), "cpu": stat.cpu_ticks}
+        if self._threads is not None:
+            switches = self._threads.switch_counts(QUICK_MAX_THREADS)
+            before = self._quick_switches
+            # a thread seen at both ends adds its increase; one seen at one end only, nothing
+            self._quick_switches_total += sum(
+                max(0, count - before[tid]) for tid, count in switches.items() if tid in before
+            )
+            self._quick_switches = switches
+            if switches:  # none readable (hidepid, not listed yet): unknown, not steady
+                counts["switches"] = self._quick_switches_total
+        return QuickReading(now, self.pid, stat.threads, counts)
 
     def close(self) -> None:
         self._detach("no longer watched", logging.DEBUG)

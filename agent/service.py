@@ -1,9 +1,11 @@
 """The host agent: samples every component when due and publishes observations.
 
 Scheduling is one loop on the main thread around a ``selectors`` selector.
-It waits for whichever comes first: the next component due, output from a
-supervised child (relayed at once, so the child never blocks on a full
-pipe), a hint, or a signal. Why not a thread per component: sampling costs
+It waits for whichever comes first: the next component due, the next fast
+check of one (:mod:`.fastcheck`: a quick reading between samples, and a
+sample at once when it shows a change), output from a supervised child
+(relayed at once, so the child never blocks on a full pipe), a hint, or a
+signal. Why not a thread per component: sampling costs
 tens of µs, so threads would only add switching and locking. Why not
 asyncio: nothing here awaits anything (``/proc`` reads and DROP puts never
 block), and handing zenoh callbacks to an event loop one
@@ -34,6 +36,7 @@ from zenoh.ext import AdvancedPublisher, CacheConfig, MissDetectionConfig, decla
 from qbfd.agent.config import AgentConfig, ComponentConfig
 from qbfd.agent.console import LogFollower, PipeRelay
 from qbfd.agent.counters import EventCounter, RateReader
+from qbfd.agent.fastcheck import FastCheck, FastPolicy
 from qbfd.agent.procfs import ProcessGone, Procfs
 from qbfd.agent.rate import RatePolicy, SamplingRate
 from qbfd.agent.sampler import ProcessWatch, Unreadable
@@ -157,6 +160,13 @@ class MonitoredComponent:
     publish_failures: int = 0
     last_sample: float = 0.0
     next_due: float = 0.0
+    #: decides from quick readings between samples whether to sample at once; None: fast checks off
+    fast: FastCheck | None = None
+    #: when the next quick reading is due (inf while there is no process to read), and the last one was taken
+    next_check: float = math.inf
+    last_check: float = 0.0
+    #: samples taken at once because a quick reading showed a change
+    early_samples: int = 0
     publisher: AdvancedPublisher | None = None
     subscribers: list[zenoh.Subscriber] = field(default_factory=list)
 
@@ -250,12 +260,13 @@ class Agent:
         self._tcp_tables = TcpTables()
         exclude = own_lineage(self._procfs)
         policy = config.rate_policy()
+        fast = config.fast_policy()
         self.components: list[MonitoredComponent] = []
         for name, spec in config.components.items():
-            self.components.append(self._component(name, spec, policy, exclude))
+            self.components.append(self._component(name, spec, policy, fast, exclude))
 
     def _component(
-        self, name: str, spec: ComponentConfig, policy: RatePolicy, exclude: frozenset[int]
+        self, name: str, spec: ComponentConfig, policy: RatePolicy, fast: FastPolicy | None, exclude: frozenset[int]
     ) -> MonitoredComponent:
         child = self._children.get(name)
         if child is not None:
@@ -268,6 +279,7 @@ class Agent:
             watch=ProcessWatch(name, find, self._procfs, tcp_tables=self._tcp_tables,
                                selector=None if child is not None else spec.watch),
             rate=SamplingRate(policy),
+            fast=FastCheck(fast) if fast is not None else None,
             child=child,
             log_file=LogFollower(spec.log, f"component {name}") if spec.log else None,
             messages=EventCounter() if spec.topics else None,
@@ -439,6 +451,8 @@ class Agent:
             assert component.publisher is not None
             payload = encode(observation)
             component.seq += 1  # also when the put fails: the diagnoser sees the loss as a seq gap
+            if component.fast is not None:
+                component.fast.published(alive, metrics)
             try:
                 component.publisher.put(payload)
             except zenoh.ZError as exc:
@@ -458,6 +472,7 @@ class Agent:
                     "component %s: sample skipped (%d so far): %s", component.name, component.skipped, exc
                 )
             component.next_due = now + component.rate.next_interval(now)
+            self._schedule_check(component, now)
             return
         except Exception:  # isolation: one component must not stop the others
             component.errors += 1
@@ -465,6 +480,54 @@ class Agent:
                 log.exception("component %s: sample failed (%d so far)", component.name, component.errors)
         component.last_sample = now
         component.next_due = now + component.rate.next_interval(now)
+        self._schedule_check(component, now)
+
+    @staticmethod
+    def _schedule_check(component: MonitoredComponent, now: float) -> None:
+        """The next quick reading, one fast period after ``now``; none while there is no process to read.
+
+        Counted from the last sample too, so that a sample taken at once
+        after a quick reading covers one period at least: its rates are
+        never those of a tiny interval.
+        """
+        fast = component.fast
+        if fast is not None:
+            component.next_check = now + fast.policy.period if fast.watching else math.inf
+
+    def _event_counts(self, component: MonitoredComponent, now: float) -> dict[str, int]:
+        """The cumulative message and console counts of ``component`` a quick reading holds."""
+        counts: dict[str, int] = {}
+        if component.log_file is not None:
+            component.log_file.poll()
+        if component.has_console:
+            counts["console_rate"] = component.console_lines()
+        # without a router since the last reading, messages were not counted: unknown, not stopped
+        blind = self._router_lost_at is not None or self._router_back_at > component.last_check
+        if component.messages is not None and not blind:
+            counts["msg_rate"] = component.messages.count
+        return counts
+
+    def fast_check(self, component: MonitoredComponent, now: float) -> None:
+        """A quick reading of ``component`` at ``now``; a sample at once if it shows a significant change."""
+        fast = component.fast
+        assert fast is not None
+        try:
+            reading = component.watch.quick_reading(now, self._event_counts(component, now))
+            change = fast.check(reading)
+        except Unreadable:
+            change = None  # the next sample says more (and counts it)
+        except Exception:  # isolation, as for a sample
+            component.errors += 1
+            change = None
+            if worth_logging(component.errors):
+                log.exception("component %s: fast check failed (%d so far)", component.name, component.errors)
+        component.last_check = now
+        if change is None:
+            self._schedule_check(component, now)
+            return
+        component.early_samples += 1
+        log.debug("component %s: %s: sampled at once", component.name, change)
+        self.sample(component, now)
 
     def run(self) -> None:
         """Sample components as they fall due, until a stop is requested."""
@@ -476,7 +539,7 @@ class Agent:
             now = self._monotonic()
             # a scan rather than a heap: a host has tens of components, and
             # hints move due times around
-            due = min(c.next_due for c in self.components)
+            due = min(min(c.next_due, c.next_check) for c in self.components)
             for key, _events in self._selector.select(max(0.0, due - now)):
                 key.data()
             if self._stop.requested:
@@ -486,6 +549,8 @@ class Agent:
             for component in self.components:
                 if component.next_due <= now:
                     self.sample(component, now)
+                elif component.next_check <= now:
+                    self.fast_check(component, now)
 
     def close(self) -> None:
         """Undeclare everything declared on the session (the caller closes it)."""
@@ -503,9 +568,9 @@ class Agent:
                 component.log_file.close()
             if component.bad_hints.count or component.errors or component.skipped or component.publish_failures:
                 log.info(
-                    "component %s: %d observations, %d sampling errors, %d samples skipped (unreadable), "
-                    "%d not published, %d bad hints",
-                    component.name, component.seq, component.errors, component.skipped,
+                    "component %s: %d observations (%d at once after a fast check), %d sampling errors, "
+                    "%d samples skipped (unreadable), %d not published, %d bad hints",
+                    component.name, component.seq, component.early_samples, component.errors, component.skipped,
                     component.publish_failures, component.bad_hints.count,
                 )
         for what, entity in (("liveliness token", self._token), ("transport events listener", self._transport_events)):

@@ -357,7 +357,7 @@ class _TaskFile:
 class _Thread:
     """The kept-open files of one thread and its start time."""
 
-    __slots__ = ("tid", "start_ticks", "status", "wchan", "syscall", "_folder")
+    __slots__ = ("tid", "start_ticks", "status", "wchan", "syscall", "schedstat", "_folder")
 
     def __init__(self, folder: str, tid: int, start_ticks: int) -> None:
         self.tid = tid
@@ -371,14 +371,21 @@ class _Thread:
             raise
         # opened only when wchan does not tell (ptrace access is checked at open)
         self.syscall: _TaskFile | None = None
+        # opened at the first quick reading: a component never checked fast does not pay its descriptor
+        self.schedstat: _TaskFile | None = None
 
     def read_syscall(self) -> bytes | None:
         if self.syscall is None:
             self.syscall = _TaskFile(f"{self._folder}/syscall")
         return self.syscall.read()
 
+    def read_schedstat(self) -> bytes | None:
+        if self.schedstat is None:
+            self.schedstat = _TaskFile(f"{self._folder}/schedstat")
+        return self.schedstat.read()
+
     def close(self) -> None:
-        for handle in (self.status, self.wchan, self.syscall):
+        for handle in (self.status, self.wchan, self.syscall, self.schedstat):
             if handle is not None:
                 handle.close()
 
@@ -404,6 +411,8 @@ class ThreadFiles:
         self._threads: dict[int, _Thread] = {}
         self._listed_count: int | None = None
         self._since_listing = 0
+        #: whether the kernel keeps each thread's schedstat (None until a quick reading tried)
+        self.schedstat: bool | None = None
 
     def _relist(self) -> None:
         try:
@@ -489,6 +498,54 @@ class ThreadFiles:
         if examined == 0:
             return None
         return ThreadSample(examined, counts, sleeping, looked_into, switches)
+
+    def switch_counts(self, limit: int) -> dict[int, int]:
+        """How often each examined thread was switched to, for at most ``limit`` threads.
+
+        The third field of ``/proc/<pid>/task/<tid>/schedstat`` (times the
+        thread was run on a cpu: its voluntary and involuntary switches),
+        a tenth of the cost of ``status``; where the kernel keeps no
+        schedstat (``CONFIG_SCHED_INFO`` off: no file, or zeros), the
+        voluntary switches of ``status``. Only the threads listed at the
+        last :meth:`sample` are read (the fast check's reading: no listing,
+        no ``wchan``); one gone or unreadable is left out, never raised.
+        """
+        switches: dict[int, int] = {}
+        for tid, thread in self._threads.items():
+            if len(switches) >= limit:
+                break
+            try:
+                if self.schedstat is not False:
+                    count = self._times_run(thread)
+                    if count is not None:
+                        switches[tid] = count
+                        continue
+                    if self.schedstat is not False:
+                        continue  # this thread only: gone, or denied
+                raw = thread.status.read()
+                if raw:
+                    switches[tid] = int(_field(raw, b"\nvoluntary_ctxt_switches:"))
+            except (OSError, ValueError, IndexError):
+                continue  # gone, or unparsable: the next full sample says which
+        return switches
+
+    def _times_run(self, thread: _Thread) -> int | None:
+        """schedstat's count of one thread; None if unknown (and ``schedstat`` False if the kernel has none)."""
+        try:
+            raw = thread.read_schedstat()
+        except FileNotFoundError:
+            # the thread is gone, or the kernel has no such file: its status tells which
+            if thread.status.read():
+                self.schedstat = False
+            return None
+        if not raw:
+            return None
+        count = int(raw.split()[2])
+        if count == 0:  # every thread has run once at least: schedstat is kept as zeros
+            self.schedstat = False
+            return None
+        self.schedstat = True
+        return count
 
     def close(self) -> None:
         for thread in self._threads.values():

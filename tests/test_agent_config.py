@@ -173,6 +173,7 @@ def test_argparse_refuses_malformed_assignments(capsys: pytest.CaptureFixture[st
         (["agent", "--watch", "pid:1"], "expected NAME=SELECTOR, got 'pid:1'"),
         (["agent", "--min-interval", "0"], "must be a finite number of seconds > 0"),
         (["agent", "--max-interval", "nan"], "must be a finite number of seconds > 0"),
+        (["agent", "--fast-check", "-1"], "must be a finite number of seconds >= 0"),
     ):
         with pytest.raises(SystemExit) as caught:
             parser.parse_args(argv)
@@ -185,6 +186,16 @@ def test_example_configuration_is_valid():
     example = Path(__file__).resolve().parents[1] / "agent" / "agent.example.toml"
     config = load_config(example)
     defaults = AgentConfig.model_fields
-    for name in ("min_interval", "max_interval", "growth", "threshold", "grace_period"):
+    for name in ("min_interval", "max_interval", "growth", "threshold", "fast_check", "grace_period"):
         assert getattr(config, name) == defaults[name].default, name
     assert set(config.components) == {"navigation", "planner"}
+
+
+def test_fast_check_is_on_by_default_and_0_turns_it_off(tmp_path: Path):
+    """fast_check defaults to 0.25 s; the flag replaces the file's value, 0 gives no fast policy, a negative one is refused."""
+    config = load_config(write(tmp_path, GOOD))
+    assert config.fast_check == 0.25 and config.fast_policy().period == 0.25
+    args = build_parser("agent").parse_args(["agent", "--fast-check", "0"])
+    assert load_config(write(tmp_path, GOOD), fast_check=args.fast_check).fast_policy() is None
+    with pytest.raises(ConfigError, match=r"agent.toml: fast_check: input should be greater than or equal to 0, got -1.0"):
+        load_config(write(tmp_path, "fast_check = -1.0\n" + GOOD))

@@ -37,11 +37,13 @@ class Router:
 
 
 class Observations:
-    """Every observation published on one key, decoded, in arrival order."""
+    """Every observation published on one key, decoded, in arrival order, with its arrival time."""
 
     def __init__(self, session, key: str) -> None:
         self._lock = threading.Lock()
         self.items: list[Observation] = []
+        #: monotonic time each of ``items`` arrived
+        self.arrived: list[float] = []
         self.keys: set[str] = set()
         self._subscriber = session.declare_subscriber(key, self._on_sample)
 
@@ -49,11 +51,17 @@ class Observations:
         observation = decode_observation(sample.payload.to_bytes())
         with self._lock:
             self.items.append(observation)
+            self.arrived.append(time.monotonic())
             self.keys.add(str(sample.key_expr))
 
     def snapshot(self) -> list[Observation]:
         with self._lock:
             return list(self.items)
+
+    def since(self, t: float) -> list[tuple[float, Observation]]:
+        """(arrival, observation) of those that arrived at or after ``t`` (monotonic s)."""
+        with self._lock:
+            return [(at, o) for at, o in zip(self.arrived, self.items) if at >= t]
 
     def wait(self, predicate: Callable[[list[Observation]], Any], what: str, timeout: float = 15.0) -> Any:
         return wait_for(lambda: predicate(self.snapshot()), timeout, what)

@@ -300,6 +300,7 @@ def test_agent_exposition_counts_samples_publish_failures_and_interval():
                 samples = scrape(registry)
                 ids = (("component", "c"), ("robot", "r1"))
                 assert samples[("qbfd_agent_samples_total", ids)] == 3
+                assert samples[("qbfd_agent_early_samples_total", ids)] == 0  # all three were due
                 assert samples[("qbfd_agent_publish_failures_total", ids)] == 0
                 rate = agent.components[0].rate
                 assert samples[("qbfd_agent_interval_seconds", ids)] == rate.next_interval(clock[0])
