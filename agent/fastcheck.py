@@ -174,6 +174,8 @@ class SlidingExtreme:
         while items and items[-1][1] <= key:
             items.pop()  # never the extreme again: an as large value came later
         items.append((at, key))
+        if items[0][0] <= at - self._span:
+            items.popleft()  # expired: one per push keeps the deque bounded without a query
 
     def value(self, now: float) -> float | None:
         """The extreme of the values pushed in ``(now - span, now]``; None if there is none."""
@@ -304,25 +306,27 @@ class FastCheck:
             published = self._metrics.get(name)
             if change is not None or published is None:
                 continue
+            # the cheap conditions first: they fail at nearly every reading
             if increase == 0 and published > 0 and name in STOPPING:
                 quiet = now - track.last_increase
-                longest = track.pauses.value(now) or 0.0
                 if (
                     quiet >= policy.confirm * policy.period
-                    and quiet >= policy.quiet_factor * longest
                     and published / scale * quiet >= policy.stop_events
+                    and quiet >= policy.quiet_factor * (track.pauses.value(now) or 0.0)
                 ):
                     change = f"{name} stopped"
                     continue
             margin = policy.margins.get(name)
-            envelope = track.windows.value(now)
-            if margin is None or envelope is None or len(track.recent) < policy.confirm:
+            if margin is None or rate <= max(published * (1.0 + policy.relative), published + margin):
                 continue
+            envelope = track.windows.value(now)
+            if envelope is None or len(track.recent) < policy.confirm:
+                continue  # no history yet: nothing says what this component's windows look like
             above = max(published * (1.0 + policy.relative), published + margin, envelope)
             if all(recent > above for _at, recent in track.recent):
                 change = f"{name} jumped"
-        for name in list(self._tracks):
-            if name not in reading.counts:
+        if len(self._tracks) != len(reading.counts):
+            for name in [name for name in self._tracks if name not in reading.counts]:
                 del self._tracks[name]  # unknown now: its history is no longer continuous
         return change
 

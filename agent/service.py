@@ -67,6 +67,12 @@ CACHE_MAX_SAMPLES = 1000
 HEARTBEAT = 1.0
 
 
+#: Checks due within this fraction of their period are taken in the same
+#: pass of the loop: the components' checks fall into step, so the loop
+#: wakes once per period for all of them rather than once for each.
+CHECK_SLACK = 0.1
+
+
 def cache_samples(min_interval: float) -> int:
     """How many observations a component's publisher caches: ``CACHE_SECONDS`` at the fastest rate."""
     return max(1, min(CACHE_MAX_SAMPLES, math.ceil(CACHE_SECONDS / min_interval)))
@@ -549,7 +555,9 @@ class Agent:
             for component in self.components:
                 if component.next_due <= now:
                     self.sample(component, now)
-                elif component.next_check <= now:
+                elif component.fast is not None and (
+                    component.next_check <= now + component.fast.policy.period * CHECK_SLACK
+                ):
                     self.fast_check(component, now)
 
     def close(self) -> None:

@@ -514,6 +514,14 @@ class ThreadFiles:
         for tid, thread in self._threads.items():
             if len(switches) >= limit:
                 break
+            handle = thread.schedstat
+            if self.schedstat and handle is not None and handle.fd is not None:
+                # the usual case, kept short: it runs for every thread at every check
+                try:
+                    switches[tid] = int(os.pread(handle.fd, _READ_SIZE, 0).split()[2])
+                except (OSError, ValueError, IndexError):
+                    pass  # gone (ESRCH), or unparsable: the next full sample says which
+                continue
             try:
                 if self.schedstat is not False:
                     count = self._times_run(thread)

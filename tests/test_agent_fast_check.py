@@ -196,6 +196,13 @@ def test_failure_onsets_are_published_within_a_few_periods(after, expected: str,
     assert len(simulation.early) <= simulation.policy.burst
 
 
+def test_an_idle_process_that_starts_to_spin_is_published_early():
+    """A process that did nothing at all (no cpu, no switch, a history of zeros) and starts to spin: 2 periods."""
+    simulation = Simulation(onset(40.1, lambda _t, _c: None, spinning))
+    simulation.run(45.0)
+    assert simulation.early[:1] == [(40.5, "cpu jumped")]
+
+
 def test_messages_that_stop_are_published_early():
     """A publisher at 10 Hz that falls silent, cpu and switches going on, is a change within 3 periods."""
 
