@@ -39,10 +39,10 @@ in a row, is a change. A cpu that wanders from 10 % to 14 % is inside both.
 
 Two further bounds keep the traffic where it is. A rule other than
 ``gone`` waits until ``learn`` seconds of readings make a history; and
-early publications are budgeted (``burst`` of them, one more every
-``refill`` seconds): a change and the follow-up that shows it over a
-clean window take two, a component noisy beyond every margin can cost at
-most one extra observation per ``refill``. ``gone`` is never held back.
+changes are budgeted (``burst`` of them, one more every ``refill``
+seconds): a component noisy beyond every margin gets at most one sample at
+once per ``refill`` (with the agent's follow-ups, see
+:mod:`qbfd.agent.service`). ``gone`` is never held back.
 
 The policy is pure: given readings and times, it never reads a clock or ``/proc``.
 """

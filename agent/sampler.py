@@ -71,8 +71,8 @@ PROCESS_METRICS = (
     "requests_unanswered",
 )
 #: A quick reading (the fast check's) reads the switch counts of at most this many
-#: threads, the lowest thread ids: each costs a few µs, and a deadlock or a
-#: loop stops the switches of the main thread and the oldest ones too.
+#: threads, the main thread and the oldest first: each costs a µs or two,
+#: and a deadlock stops the switches of those too.
 QUICK_MAX_THREADS = 32
 # A process with no thread examined yet: every thread found later is new.
 _NO_THREADS = ThreadSample(0, {}, 0, 0, {})

@@ -71,6 +71,11 @@ HEARTBEAT = 1.0
 #: pass of the loop: the components' checks fall into step, so the loop
 #: wakes once per period for all of them rather than once for each.
 CHECK_SLACK = 0.1
+#: After a sample taken at once, this many more follow one fast period apart,
+#: over intervals wholly after the change, before the adaptive interval
+#: takes over again: a filter whose prior of a failure grows with the
+#: interval takes a short reading as weak evidence, and wants a few.
+FOLLOW_UPS = 2
 
 
 def cache_samples(min_interval: float) -> int:
@@ -173,6 +178,8 @@ class MonitoredComponent:
     last_check: float = 0.0
     #: samples taken at once because a quick reading showed a change
     early_samples: int = 0
+    #: samples still to take one fast period apart after such a sample
+    follow_ups: int = 0
     publisher: AdvancedPublisher | None = None
     subscribers: list[zenoh.Subscriber] = field(default_factory=list)
 
@@ -486,6 +493,9 @@ class Agent:
                 log.exception("component %s: sample failed (%d so far)", component.name, component.errors)
         component.last_sample = now
         component.next_due = now + component.rate.next_interval(now)
+        if component.follow_ups > 0 and component.fast is not None:
+            component.follow_ups -= 1
+            component.next_due = min(component.next_due, now + component.fast.policy.period)
         self._schedule_check(component, now)
 
     @staticmethod
@@ -533,6 +543,7 @@ class Agent:
             return
         component.early_samples += 1
         log.debug("component %s: %s: sampled at once", component.name, change)
+        component.follow_ups = FOLLOW_UPS
         self.sample(component, now)
 
     def run(self) -> None:

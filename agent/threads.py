@@ -429,7 +429,7 @@ class ThreadFiles:
         for tid in list(self._threads):
             if tid not in keep:
                 self._threads.pop(tid).close()
-        for tid in keep:
+        for tid in tids[: self._max_threads]:  # in order: the main thread and the oldest first
             if tid in self._threads:
                 continue
             folder = f"{self._folder}/{tid}"

@@ -21,6 +21,7 @@ import pytest
 from qbfd.agent.fastcheck import FastCheck, FastPolicy, QuickReading, SlidingExtreme
 from tests.live import wait_for
 from tests.test_agent_live import AgentProcess, Router, cleanup, router  # noqa: F401 (fixtures)
+from tests.test_agent_wait_evidence import tree  # noqa: F401 (a fixture)
 
 CLOCK = 100  # clock ticks per second in the synthetic counters
 PERIOD = 0.25
@@ -269,6 +270,7 @@ def test_the_budget_bounds_early_samples_of_a_pathological_component():
     simulation = Simulation(step, policy=policy)
     simulation.run(120.0)
     assert len(simulation.early) <= policy.burst + (120.0 - policy.learn) / policy.refill + 1
+    assert simulation.check.held_back > 0  # it did want more
 
 
 def test_an_unknown_count_is_not_a_stopped_one():
@@ -293,6 +295,40 @@ def test_policy_is_checked_at_construction():
         FastPolicy(confirm=0)
     with pytest.raises(ValueError, match="margin of 'cpu'"):
         FastPolicy(margins={"cpu": float("nan")})
+
+
+# ------------------------------------------------------------------ reading
+def test_quick_reading_counts_schedstat_else_the_voluntary_switches(tree):
+    """On a recorded tree: schedstat's count of times run where the kernel keeps it, else status's voluntary switches."""
+    from tests.test_agent_wait_evidence import FIXTURE_PID, fixture_watch, set_switches
+
+    tasks = tree / str(FIXTURE_PID) / "task"
+    # no schedstat recorded (as with CONFIG_SCHED_INFO off): the voluntary switches, 4 + 1 + 1
+    watch = fixture_watch(tree)
+    watch.sample(1.0)  # attaches, lists the threads
+    first = watch.quick_reading(1.25)
+    assert first is not None and (first.pid, first.threads) == (FIXTURE_PID, 3)
+    set_switches(tree, 7403, voluntary=11, involuntary=5)
+    assert watch.quick_reading(1.5).counts["switches"] - first.counts["switches"] == 10  # involuntary left out
+    watch.close()
+    # schedstat there: its third field, voluntary and involuntary together
+    for tid, runs in ((7402, 40), (7403, 8), (7404, 2)):
+        (tasks / str(tid) / "schedstat").write_text(f"1000 2000 {runs}\n")
+    watch = fixture_watch(tree)
+    watch.sample(2.0)
+    start = watch.quick_reading(2.25).counts["switches"]
+    (tasks / "7404" / "schedstat").write_text("1500 2500 9\n")
+    assert watch.quick_reading(2.5).counts["switches"] - start == 7
+    watch.close()
+    # kept as zeros (schedstat compiled in, not collected): back to status
+    for tid in (7402, 7403, 7404):
+        (tasks / str(tid) / "schedstat").write_text("0 0 0\n")
+    watch = fixture_watch(tree)
+    watch.sample(3.0)
+    start = watch.quick_reading(3.25).counts["switches"]
+    set_switches(tree, 7402, voluntary=9, involuntary=0)
+    assert watch.quick_reading(3.5).counts["switches"] - start == 5
+    watch.close()
 
 
 # ------------------------------------------------------------------ live
@@ -340,7 +376,7 @@ def component(mode: str, log_path, processes: list[subprocess.Popen]) -> subproc
 
 
 def test_agent_samples_at_once_after_a_check_and_never_within_a_period_of_a_sample(router: Router, cleanup, tmp_path):
-    """In the agent's own loop (its clock given): checks one period after each sample, a kill sampled at the next, then none."""
+    """In the agent's own loop (its clock given): checks a period after each sample, a kill sampled at the next, two follow-ups."""
     from qbfd.agent.config import load_config
     from qbfd.agent.service import Agent
 
@@ -370,6 +406,15 @@ def test_agent_samples_at_once_after_a_check_and_never_within_a_period_of_a_samp
     last = observations.wait(lambda items: items[-1] if len(items) == 2 else None, "the early observation")
     assert not last.alive and last.interval == pytest.approx(4 * FAST)  # since the sample, three checks before
     assert c.next_check == float("inf")  # no process to read: only the samples due look for one
+    # two follow-ups one period apart, then the adaptive interval again
+    for seq in (3, 4):
+        assert c.next_due == pytest.approx(clock[0] + FAST)
+        clock[0] = c.next_due
+        agent.sample(c, clock[0])
+        assert c.seq == seq
+    assert c.next_due - clock[0] >= 1.0  # min_interval: the change (death) brought it down to it
+    intervals = [o.interval for o in observations.wait(lambda items: items if len(items) == 4 else None, "4")]
+    assert intervals[2:] == pytest.approx([FAST, FAST])
 
 
 def test_steady_component_is_published_no_more_often_with_fast_checks(router: Router, cleanup, tmp_path):
@@ -436,3 +481,7 @@ def test_failure_is_published_within_two_fast_periods(router: Router, cleanup, t
         assert first.alive and first.metrics["threads_lock_wait"] == 1.0, first.metrics
         assert first.metrics["cpu"] < 5.0
     assert any("sampled at once" in line for line in agents[0].stderr)
+    # two follow-ups a period apart, wholly after the change, then the adaptive rate (min_interval 1 s)
+    later = wait_for(lambda: arrivals.since(changed)[:4] if len(arrivals.since(changed)) >= 4 else None, 10, "follow-ups")
+    assert [round(o.interval / FAST) for _at, o in later[1:3]] == [1, 1], [o.interval for _at, o in later]
+    assert later[3][1].interval > 0.9
