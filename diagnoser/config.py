@@ -11,6 +11,8 @@ machine::
     forget_after = 600.0  # STALE and no evidence for this long: forgotten unless in a structure (0: never)
     max_clock_ahead = 60.0  # observations stamped further ahead of this clock are refused
     max_seq_jump = 1000   # a sequence number further ahead of the last one is refused
+    publish_change = 0.05 # a step is published at once if p_failure moved more (or the level...), else once a slice
+    republish_every = 10.0  # an estimate nothing changed is published again this often
 
     [[components]]        # first match wins; glob over "robot/component" or "component"
     match = "*/planner*"
@@ -78,6 +80,14 @@ class ServiceSettings(_Strict):
     queue_size: int = Field(default=200_000, ge=100)
     #: Estimates kept per component for ``?history=N`` queries.
     history: int = Field(default=300, ge=1)
+    #: An estimate is published at once when its level, detection, diagnosis
+    #: or staleness changes, or its p_failure moved by more than this since
+    #: the one last published; otherwise at most once per slice (``zenoh
+    #: get`` and the metrics always see the latest step). 0: every step that moves it at all.
+    publish_change: float = Field(default=0.05, ge=0, le=1)
+    #: An estimate that nothing changed is published again after this long:
+    #: a heartbeat for subscribers; evidence_t says how old its evidence is.
+    republish_every: float = Field(default=10.0, gt=0)
     #: After the warm-up the baseline keeps adapting, slowly: samples taken
     #: while the component is OK with P(failure) below ``adapt_p_failure``
     #: join a window of the last ``adapt_window`` samples (the warm-up's

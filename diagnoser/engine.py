@@ -145,7 +145,9 @@ class Component:
     counters: ComponentCounters = field(default_factory=ComponentCounters)
     last_hint: float = -1e18
     not_running_since: float | None = None  # warm-up only: when the process was last seen gone
-    last_publish: float = -1e18
+    last_publish: float = -1e18  # when ``published`` was (diagnoser clock)
+    #: the estimate last published; ``estimate`` is the latest, published or not (see DiagnosisEngine.due)
+    published: Estimate | None = None
     intervals: deque = field(default_factory=lambda: deque(maxlen=20))
     deriver: EvidenceDeriver | None = None  # derived observations and demand gating (common/evidence.py)
     adapted: Baseline | None = None  # the baseline that keeps adapting after the warm-up
@@ -237,22 +239,60 @@ class DiagnosisEngine:
         self._adapt(comp, evidence, estimate, now)
         return estimate
 
-    def tick(self, now: float) -> list[Estimate]:
-        """Re-stamp estimates that waited a slice for evidence, and follow staleness.
+    def due(self, est: Estimate) -> bool:
+        """Whether the latest estimate of a component is to be published now (see ``publish_change``).
 
-        Called at least once per slice by the service. Without evidence the
-        belief stays where the last evidence left it: the time elapsed is
-        predicted over with the next observation (:meth:`_step`), never by
-        itself, so the model's recovery rates cannot carry a failing
-        component, least of all a stale one, towards ok.
+        At once when its level, detection, diagnosis or staleness differs
+        from the one last published, or its p_failure moved by more than
+        ``publish_change``; otherwise once a slice has passed since that
+        one. An estimate held back is published by :meth:`tick` within a
+        slice, unless a later one replaced it meanwhile. The caller
+        publishes what is due and tells :meth:`published`.
+        """
+        comp = self.components.get((est.robot, est.component))
+        last = None if comp is None else comp.published
+        return (
+            last is None
+            or est.level != last.level
+            or est.diagnosis != last.diagnosis
+            or est.stale != last.stale
+            or est.detection != last.detection
+            or abs(est.p_failure - last.p_failure) > self.settings.publish_change
+            or est.t - last.t >= self.settings.slice
+        )
+
+    def published(self, est: Estimate) -> None:
+        """``est`` went out: what :meth:`due` and :meth:`tick` compare with from now on."""
+        comp = self.components.get((est.robot, est.component))
+        if comp is not None:
+            comp.published = est
+            comp.last_publish = est.t - self.wall_offset
+
+    def tick(self, now: float, components: Iterable[Component] | None = None) -> list[Estimate]:
+        """What is to be published without new evidence: staleness, held-back estimates, heartbeats.
+
+        Called at least once per slice by the service, over every component
+        (``components`` lets it take them in chunks). An estimate whose
+        staleness changed is re-stamped and returned; a held-back one (see
+        :meth:`due`) once a slice has passed since the last publication; and
+        one that nothing changed is re-stamped every ``republish_every`` s.
+        Without evidence the belief stays where the last evidence left it: the
+        time elapsed is predicted over with the next observation
+        (:meth:`_step`), never by itself, so the model's recovery rates cannot
+        carry a failing component, least of all a stale one, towards ok.
         """
         out = []
         slice_s = self.settings.slice
-        for comp in self.components.values():
-            if comp.estimate is None:
+        heartbeat = self.settings.republish_every
+        for comp in self.components.values() if components is None else components:
+            est = comp.estimate
+            if est is None:
                 continue
-            if self._is_stale(comp, now) != comp.estimate.stale or now - comp.last_publish >= slice_s:
+            since = now - comp.last_publish
+            if self._is_stale(comp, now) != est.stale or since >= heartbeat:
                 out.append(self._publish(comp, self._restamp(comp, now)))
+            elif est is not comp.published and since >= slice_s:
+                out.append(est)
         return out
 
     def forget(self, now: float) -> list[Component]:
@@ -621,8 +661,8 @@ class DiagnosisEngine:
         return self._estimate(comp, now, comp.last_seq)
 
     def _publish(self, comp: Component, est: Estimate) -> Estimate:
+        """``est`` is the component's latest estimate (published or held back: see :meth:`due`)."""
         comp.estimate = est
-        comp.last_publish = est.t - self.wall_offset
         return est
 
     # ------------------------------------------------------ recombination
@@ -635,13 +675,21 @@ class DiagnosisEngine:
 
     def robot_states(self, robots: Iterable[str], now: float) -> list[RobotState]:
         """The states of ``robots``, in one pass over the components (not one per robot)."""
-        wanted = list(robots)
-        by_robot: dict[str, dict[str, Component]] = {r: {} for r in wanted}
+        groups = self.components_of(robots)
+        return [self.robot_state_of(robot, comps, now) for robot, comps in groups.items()]
+
+    def components_of(self, robots: Iterable[str]) -> dict[str, dict[str, Component]]:
+        """The components of each of ``robots``, by name, in one pass over all of them."""
+        by_robot: dict[str, dict[str, Component]] = {r: {} for r in robots}
         for (robot, name), comp in list(self.components.items()):
             group = by_robot.get(robot)
             if group is not None:
                 group[name] = comp
-        return [self._robot_state(robot, by_robot[robot], now) for robot in wanted]
+        return by_robot
+
+    def robot_state_of(self, robot: str, comps: dict[str, Component], now: float) -> RobotState:
+        """The state of ``robot`` from its components ``comps`` (see :meth:`components_of`)."""
+        return self._robot_state(robot, comps, now)
 
     def _robot_state(self, robot: str, comps: dict[str, Component], now: float) -> RobotState:
         configured = self.config.config.robots.get(robot)
@@ -697,11 +745,11 @@ class DiagnosisEngine:
         )
 
     # --------------------------------------------------------------- hints
-    def hints(self, now: float) -> list[Hint]:
+    def hints(self, now: float, components: Iterable[Component] | None = None) -> list[Hint]:
         """Ask agents for faster sampling of components that are uncertain or failing."""
         out = []
         s = self.settings
-        for comp in self.components.values():
+        for comp in self.components.values() if components is None else components:
             est = comp.estimate
             if est is None or est.stale or comp.plugin is None:
                 continue

@@ -9,7 +9,12 @@ publishing happens on the event loop; nothing on it blocks on the network
 (puts use congestion control DROP, queries are answered from zenoh's threads
 out of immutable snapshots).
 
-Published: ``qbfd/<robot>/<component>/estimate`` on every step,
+Published: ``qbfd/<robot>/<component>/estimate`` at the step that changes its
+level, detection, diagnosis or staleness or moves p_failure by more than
+``publish_change``, otherwise at most once a slice, and again every
+``republish_every`` s when nothing changes (queries always answer the latest
+step); the periodic step goes over the components in chunks of
+:data:`TICK_CHUNK`, so that with very many the intake is never held long;
 ``qbfd/<robot>/state`` and ``qbfd/fleet`` every slice and whenever a level
 or a detection changes (at most a third of the time, see :meth:`_drain`), hints on
 ``qbfd/<robot>/<component>/hint``.
@@ -40,6 +45,7 @@ from qbfd.common.schema import Estimate, FleetState, RobotState, decode_observat
 from qbfd.diagnoser import state as state_file
 from qbfd.diagnoser.config import LoadedConfig
 from qbfd.diagnoser.engine import DiagnosisEngine
+from qbfd.diagnoser.history import EstimateHistory
 
 if TYPE_CHECKING:
     from qbfd.common.metrics import MetricsServer
@@ -53,6 +59,14 @@ NEWCOMERS_PER_PASS = 100
 #: Robot and fleet states follow a change of level at once, but never more than twice their cost, nor
 #: this long, after the last time (and every slice anyway).
 STATES_EVERY = 0.1
+#: Keys with a declared publisher (a put through one costs 0.7 µs, a session put 3 µs); beyond, session
+#: puts: declaring one costs the more the more there are (60 µs at 2,000, 0.5 ms at 12,000 on this machine).
+MAX_PUBLISHERS = 2000
+#: Seconds of recombination per publication of the states: robots beyond it wait for the next one.
+STATES_BUDGET = 0.02
+#: Components the periodic step takes between two turns of the intake: with very many, one
+#: step over them all would hold real estimates back (about 10 ms each chunk).
+TICK_CHUNK = 2000
 #: At most this long undeclaring publishers when stopping; the session's close takes the rest.
 UNDECLARE_SECONDS = 0.3
 
@@ -85,6 +99,8 @@ class ServiceCounters:
     bad_keys: int = 0
     mismatched_keys: int = 0  # payload names another robot/component than its key
     estimates_published: int = 0
+    #: steps whose estimate was not published at once, the change too small (see DiagnosisEngine.due)
+    estimates_held: int = 0
     queries: int = 0
     publish_errors: int = 0  # publications that raised: each is isolated from the others
     #: observations zenoh reported lost for good (not in their publisher's cache any more)
@@ -127,7 +143,11 @@ class DiagnoserService:
         # read by the queryable on zenoh's threads: list(d.items()) and list(deque)
         # copy under the GIL in one C call, so a reader never sees a torn state
         self._latest: dict[str, bytes] = {}
-        self._history: dict[str, deque[bytes]] = {}
+        #: published estimates per estimate key, compact (see diagnoser.history)
+        self._history: dict[str, EstimateHistory] = {}
+        #: the latest estimate of a component when it was held back (see DiagnosisEngine.due): what
+        #: queries answer instead of the last published one, until the tick publishes it
+        self._held: dict[str, Estimate] = {}
         self._levels: dict[tuple[str, str], tuple[str, str]] = {}
         self._dirty_states = True
         #: robots whose components changed since their state was last computed
@@ -204,25 +224,56 @@ class DiagnoserService:
         except (ValueError, zenoh.ZError) as exc:
             query.reply_err(f"bad query: {exc}".encode())
             return
-        latest = self._latest
-        for key, payload in list(latest.items()):
+        for key in list(self._latest):
             if not selector.intersects(zenoh.KeyExpr(key)):
                 continue
             if n_history > 0 and key.endswith("/estimate"):
-                for past in list(self._history.get(key, ()))[-n_history:]:
-                    query.reply(key, past)
+                for one in self.history(key, n_history):
+                    query.reply(key, one)
             else:
-                query.reply(key, payload)
+                payload = self.latest(key)
+                if payload is not None:
+                    query.reply(key, payload)
+
+    def latest(self, key: str) -> bytes | None:
+        """What a query of ``key`` is answered: the latest step, even one held back from publication."""
+        held = self._held.get(key)
+        if held is not None:
+            try:
+                return encode(held)
+            except ValueError:  # cannot be (an estimate fits), but a query must not fail on it
+                pass
+        return self._latest.get(key)
+
+    def history(self, key: str, n: int) -> list[bytes]:
+        """The last ``n`` estimates published on ``key``, oldest first, the latest step last if it was held back."""
+        held = self._held.get(key)
+        past = self._history.get(key)
+        out = past.last(n - (held is not None)) if past is not None else []
+        if held is not None:
+            out.append(encode(held))
+        return out
 
     # ---------------------------------------------------------- loop side
     def _put(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
-            # declared once per key and kept: a local call, no network round trip;
-            # the number of keys is bounded by max_components
+            if len(self._publishers) >= MAX_PUBLISHERS:
+                self.session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP)
+                return
+            # declared once per key and kept: a local call, no network round trip
             pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
             self._publishers[key] = pub
         pub.put(payload)
+
+    def _step_estimate(self, est: Estimate) -> None:
+        """The estimate of a step: published if due (see DiagnosisEngine.due), held back otherwise."""
+        if self.engine.due(est):
+            self._emit_estimate(est)
+            return
+        self._held[keys.estimate_key(est.robot, est.component)] = est
+        self.counters.estimates_held += 1
+        self._follow(est)
 
     def _emit_estimate(self, est: Estimate) -> None:
         key = keys.estimate_key(est.robot, est.component)
@@ -230,10 +281,16 @@ class DiagnoserService:
         self._latest[key] = payload
         past = self._history.get(key)
         if past is None:
-            past = self._history[key] = deque(maxlen=self.settings.history)
-        past.append(payload)
+            past = self._history[key] = EstimateHistory(self.settings.history)
+        past.append(est)
+        self._held.pop(key, None)
         self._publish(key, payload)
+        self.engine.published(est)
         self.counters.estimates_published += 1
+        self._follow(est)
+
+    def _follow(self, est: Estimate) -> None:
+        """The robot and fleet states follow the latest estimates, published or held back."""
         ids = (est.robot, est.component)
         marker = (est.level, est.detection)
         if self._levels.get(ids) != marker:
@@ -260,12 +317,27 @@ class DiagnoserService:
         robots = self.engine.robots()
         cached = self._robot_states
         changed = [r for r in robots if r in self._dirty_robots or r not in cached]
-        self._dirty_robots.clear()
-        fresh = {rs.robot: rs for rs in self.engine.robot_states(changed, now)}
+        # recombined within a budget: robots left over stay due (their last state re-stamped meanwhile),
+        # so that a flood of components in many robots never holds the intake for long
+        until = time.monotonic() + STATES_BUDGET
+        fresh: dict[str, RobotState] = {}
+        left: set[str] = set()
+        groups = self.engine.components_of(changed) if changed else {}
+        for robot, comps in groups.items():
+            if fresh and time.monotonic() > until:
+                left.add(robot)
+                continue
+            fresh[robot] = self.engine.robot_state_of(robot, comps, now)
+        self._dirty_robots = left
         t = now + self.engine.wall_offset
         robot_states = []
         for robot in robots:
-            rs = fresh.get(robot) or cached[robot].model_copy(update={"t": t})
+            rs = fresh.get(robot)
+            if rs is None:
+                last = cached.get(robot)
+                if last is None:  # never computed yet: the next publication has it
+                    continue
+                rs = last.model_copy(update={"t": t})
             robot_states.append(rs)
             key = keys.state_key(robot)
             try:
@@ -281,8 +353,8 @@ class DiagnoserService:
         payload = encode(fleet)
         self._latest[keys.FLEET_KEY] = payload
         self._publish(keys.FLEET_KEY, payload)
-        self._dirty_states = False
         self.states = (tuple(robot_states), fleet)  # one assignment: a reader sees the old pair or the new
+        self._dirty_states = bool(left)
         return robot_states, fleet
 
     def _forget(self, now: float) -> None:
@@ -295,6 +367,7 @@ class DiagnoserService:
             key = keys.estimate_key(comp.robot, comp.name)
             self._latest.pop(key, None)
             self._history.pop(key, None)
+            self._held.pop(key, None)
             self._levels.pop((comp.robot, comp.name), None)
             self._p_failures.pop((comp.robot, comp.name), None)
             self._dirty_robots.add(comp.robot)
@@ -427,7 +500,7 @@ class DiagnoserService:
             return
         est = self.engine.observe(obs, now)
         if est is not None:
-            self._emit_estimate(est)
+            self._step_estimate(est)
 
     async def _drain(self) -> None:
         assert self._wake is not None and self._stop is not None
@@ -507,6 +580,9 @@ class DiagnoserService:
         period = self.settings.slice
         next_at = time.monotonic()
         next_report = next_at + 60.0
+        # forgetting looks at every component: often enough for its limit, not every slice
+        forget_every = max(period, min(10.0, self.settings.forget_after / 10))
+        forgot_at = -float("inf")
         while not self._stop.is_set():
             next_at += period
             try:
@@ -517,17 +593,18 @@ class DiagnoserService:
             now = self.clock()
             # follow steps of the wall clock in the stamps only, never in elapsed time
             self.engine.wall_offset = self.wall() - now
-            # each part on its own: one that fails neither stops the others nor floods the log
-            for what, part in (
-                ("forget", self._forget),
-                ("tick", self._tick_estimates),
-                ("states", self._emit_states),
-                ("hints", self._emit_hints),
-            ):
+            if now - forgot_at >= forget_every:
+                forgot_at = now
                 try:
-                    part(now)
+                    self._forget(now)
                 except Exception:
-                    self._errors(what, "during the periodic step (%s)", what)
+                    self._errors("forget", "during the periodic step (forget)")
+            # over every component, in chunks: the intake runs between them
+            await self._tick_components(now)
+            try:
+                self._emit_states(now)
+            except Exception:
+                self._errors("states", "during the periodic step (states)")
             if now >= next_report:
                 next_report = now + 60.0
                 try:
@@ -535,16 +612,32 @@ class DiagnoserService:
                 except Exception:
                     self._errors("counters", "while logging the counters")
 
-    def _tick_estimates(self, now: float) -> None:
-        for est in self.engine.tick(now):
+    async def _tick_components(self, now: float) -> None:
+        """The engine's tick and hints over every component, TICK_CHUNK at a time, each chunk on its own."""
+        components = list(self.engine.components.values())  # one C call: the intake may add some meanwhile
+        for start in range(0, len(components), TICK_CHUNK):
+            chunk = components[start:start + TICK_CHUNK]
+            try:
+                self._tick_estimates(now, chunk)
+            except Exception:
+                self._errors("tick", "during the periodic step (tick)")
+            try:
+                self._emit_hints(now, chunk)
+            except Exception:
+                self._errors("hints", "during the periodic step (hints)")
+            if start + TICK_CHUNK < len(components):
+                await asyncio.sleep(0)
+
+    def _tick_estimates(self, now: float, components: list[Any] | None = None) -> None:
+        for est in self.engine.tick(now, components):
             try:
                 self._emit_estimate(est)
             except Exception:
                 self.counters.publish_errors += 1
                 self._errors("estimate", "estimate of %s/%s not published", est.robot, est.component)
 
-    def _emit_hints(self, now: float) -> None:
-        for hint in self.engine.hints(now):
+    def _emit_hints(self, now: float, components: list[Any] | None = None) -> None:
+        for hint in self.engine.hints(now, components):
             self._publish(keys.hint_key(hint.robot, hint.component), encode(hint))
 
     def stop(self) -> None:

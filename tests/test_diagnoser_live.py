@@ -80,6 +80,8 @@ def test_estimates_states_and_wildcard_queries(live):
     assert states["qbfd/r1/state"].components == {"a": "OK", "b": "OK"}
     fleet = [m for _, m in query(session, keys.FLEET_KEY) if isinstance(m, FleetState)]
     assert len(fleet) == 1 and set(fleet[0].robots) == {"r1", "r2"}
+    # published at least once a slice: five of them within a few seconds
+    pump([r1, r2], lambda: len(query(session, "qbfd/r1/a/estimate?history=5")) == 5, 20, "5 estimates of a")
     history = [m for _, m in query(session, "qbfd/r1/a/estimate?history=5")]
     assert len(history) == 5 and all(isinstance(m, Estimate) and m.component == "a" for m in history)
     assert [m.t for m in history] == sorted(m.t for m in history)

@@ -165,7 +165,7 @@ def test_diagnoser_exposition_matches_what_it_publishes_and_forgets_with_the_eng
         samples = scrape(registry)
 
         for (robot, comp) in seq:
-            est = decode_estimate(service._latest[keys.estimate_key(robot, comp)])  # what `zenoh get` answers
+            est = decode_estimate(service.latest(keys.estimate_key(robot, comp)))  # what `zenoh get` answers
             ids = {"robot": robot, "component": comp}
             assert samples[("qbfd_component_p_failure", tuple(sorted(ids.items())))] == pytest.approx(est.p_failure)
             posterior = {dict(k)["state"]: v for k, v in series(samples, "qbfd_component_posterior", **ids).items()}

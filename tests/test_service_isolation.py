@@ -53,6 +53,9 @@ class Session:
     def declare_publisher(self, key, **_options):
         return Publisher(self, key)
 
+    def put(self, key, payload, **_options):
+        Publisher(self, key).put(payload)
+
     def keys_put(self):
         return {k for k, _ in self.puts}
 
@@ -94,7 +97,7 @@ def test_a_failing_periodic_part_leaves_the_others_running(caplog):
     feed(service, "r1", "a", 0, clock[0])
     calls = []
 
-    def broken_hints(now):
+    def broken_hints(now, components=None):
         calls.append(now)
         raise RuntimeError("hints broke")
 
@@ -120,6 +123,30 @@ def test_a_failing_periodic_part_leaves_the_others_running(caplog):
     assert 1 <= len([r for r in caplog.records if "(hints)" in r.getMessage()]) <= 3
 
 
+def test_robots_beyond_the_recombination_budget_wait_for_the_next_publication(monkeypatch):
+    """With no time for more than one robot per publication, the others keep their last state, re-stamped, and
+    are recombined by the following publications, one each, until none is left due."""
+    session = Session()
+    clock = [1000.0]
+    service = service_with(session, clock)
+    for robot in ("r1", "r2", "r3"):
+        feed(service, robot, "c", 0, clock[0])
+    service._emit_states(clock[0])
+    monkeypatch.setattr(service_module, "STATES_BUDGET", -1.0)  # spent before it starts: one robot each time
+    asked = []
+    original = service.engine.robot_state_of
+    service.engine.robot_state_of = lambda robot, comps, now: asked.append(robot) or original(robot, comps, now)
+    clock[0] += 1.0
+    service._dirty_robots, service._dirty_states = {"r1", "r2", "r3"}, True  # each had a component change
+    rounds = []
+    while service._dirty_states and len(rounds) < 5:
+        states, _ = service._emit_states(clock[0])
+        rounds.append(list(asked))
+        asked.clear()
+        assert [s.robot for s in states] == ["r1", "r2", "r3"] and all(s.t == clock[0] for s in states)
+    assert sorted(r for done in rounds for r in done) == ["r1", "r2", "r3"] and all(len(d) == 1 for d in rounds)
+
+
 def test_only_robots_whose_components_changed_are_recombined():
     """After a first full pass, a new estimate of r2's component recombines r2 alone; r1's state is re-stamped."""
     session = Session()
@@ -130,12 +157,12 @@ def test_only_robots_whose_components_changed_are_recombined():
             feed(service, robot, f"c{i}", 0, clock[0])
     service._emit_states(clock[0])
     asked = []
-    original = service.engine.robot_states
-    service.engine.robot_states = lambda robots, now: asked.append(list(robots)) or original(robots, now)
+    original = service.engine.robot_state_of
+    service.engine.robot_state_of = lambda robot, comps, now: asked.append(robot) or original(robot, comps, now)
     clock[0] += 1.0
     feed(service, "r2", "c1", 1, clock[0])
     states, _ = service._emit_states(clock[0])
-    assert asked == [["r2"]]
+    assert asked == ["r2"]
     assert [s.robot for s in states] == ["r1", "r2", "r3"] and all(s.t == clock[0] for s in states)
     assert decode_robot_state(service._latest[keys.state_key("r1")]).t == clock[0]
 
@@ -279,7 +306,8 @@ def test_observations_of_known_components_go_before_those_of_new_ones():
     """500 new names queued before one observation of a known component: its estimate is put first; the new ones
     follow NEWCOMERS_PER_PASS at a time, all of them in the end."""
     session = Session()
-    config = load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1})
+    # a slice of 1 ms: the known component's second estimate is due, whatever it changed
+    config = load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1, "slice": 0.001})
     service = DiagnoserService(session, config)
 
     def put(component, seq):
