@@ -38,15 +38,33 @@ LAG_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5
 
 
 class DiagnoserCollector(Collector):
-    """The diagnosis (per component, robot, fleet) and the diagnoser's own health, read at scrape time."""
+    """The diagnosis (per component, robot, fleet) and the diagnoser's own health, read at scrape time.
 
-    def __init__(self, service: DiagnoserService) -> None:
+    ``part`` is one of :data:`PARTS`, each registered as a collector of its
+    own with the names it serves (``describe``), so that a scrape asking for
+    some names only (``/metrics?name[]=qbfd_components``) collects only the
+    parts that serve them: with 100,000 components the page of every
+    component's series takes seconds, the health counters a millisecond.
+    """
+
+    PARTS = ("components", "states", "health")
+
+    def __init__(self, service: DiagnoserService, part: str | None = None) -> None:
         self.service = service
+        self.parts = self.PARTS if part is None else (part,)
 
     def collect(self) -> Iterator[Metric]:
-        yield from self._components()
-        yield from self._robots_and_fleet()
-        yield from self._health()
+        if "components" in self.parts:
+            yield from self._components()
+        if "states" in self.parts:
+            yield from self._robots_and_fleet()
+        if "health" in self.parts:
+            yield from self._health()
+
+    def describe(self) -> Iterator[Metric]:
+        """The families this collector serves, without their samples: what the registry routes names by."""
+        for family in self.collect():
+            yield type(family)(family.name, family.documentation)
 
     def _components(self) -> Iterator[Metric]:
         labels = ["robot", "component"]
@@ -75,19 +93,19 @@ class DiagnoserCollector(Collector):
 
     def _robots_and_fleet(self) -> Iterator[Metric]:
         states = self.service.states
-        if states is None:  # nothing published yet: no series rather than made-up ones
-            return
-        robots, fleet = states
         p_failure = GaugeMetricFamily("qbfd_robot_p_failure", "P(robot failed), recombined over its structure", labels=["robot"])
         level = GaugeMetricFamily("qbfd_robot_level", "1 for the robot's current level, 0 for the others", labels=["robot", "level"])
-        for rs in robots:
-            p_failure.add_metric([rs.robot], rs.p_failure)
-            for name in LEVELS:
-                level.add_metric([rs.robot, name], 1.0 if rs.level == name else 0.0)
-        yield p_failure
-        yield level
-        yield GaugeMetricFamily("qbfd_fleet_p_failure", "P(fleet failed), recombined over its robots", value=fleet.p_failure)
-        yield GaugeMetricFamily("qbfd_fleet_expected_failed", "expected number of failed robots", value=fleet.expected_failed)
+        fleet_p = GaugeMetricFamily("qbfd_fleet_p_failure", "P(fleet failed), recombined over its robots")
+        fleet_n = GaugeMetricFamily("qbfd_fleet_expected_failed", "expected number of failed robots")
+        if states is not None:  # nothing published yet: no series rather than made-up ones
+            robots, fleet = states
+            for rs in robots:
+                p_failure.add_metric([rs.robot], rs.p_failure)
+                for name in LEVELS:
+                    level.add_metric([rs.robot, name], 1.0 if rs.level == name else 0.0)
+            fleet_p.add_metric([], fleet.p_failure)
+            fleet_n.add_metric([], fleet.expected_failed)
+        yield from (p_failure, level, fleet_p, fleet_n)
 
     def _health(self) -> Iterator[Metric]:
         service = self.service
@@ -128,7 +146,7 @@ class DiagnoserCollector(Collector):
             value=totals.resyncs,
         )
         yield CounterMetricFamily(
-            "qbfd_agent_restarts", "agents recognised as restarted (another incarnation, or seq back with a later time)",
+            "qbfd_agent_restarts", "components whose agent was recognised as restarted (another incarnation, or seq back with a later time)",
             value=totals.agent_restarts,
         )
         yield CounterMetricFamily("qbfd_plugin_errors", "plug-in steps that raised or returned an invalid estimate", value=totals.plugin_errors)
@@ -171,5 +189,6 @@ class LoopLagProbe:
 
 def register(service: DiagnoserService, registry: CollectorRegistry) -> LoopLagProbe:
     """Expose ``service`` on ``registry``; the probe returned is to be run on the service's loop."""
-    registry.register(DiagnoserCollector(service))
+    for part in DiagnoserCollector.PARTS:
+        registry.register(DiagnoserCollector(service, part))
     return LoopLagProbe(registry)

@@ -170,6 +170,8 @@ class DiagnoserService:
         #: the routers this session is connected to (transport events), read by the metrics endpoint
         self.routers: set[str] = set()
         self._router_lost_at: float | None = None
+        #: the trouble counters of the last counter line: a warning only when one grew since
+        self._trouble_logged: tuple[int, ...] = (0,) * 12
 
     # --------------------------------------------------------- zenoh side
     def _enqueue(self, kind: str, key: Any, payload: bytes) -> None:
@@ -563,16 +565,23 @@ class DiagnoserService:
         self._wake_set()
 
     def _log_counters(self) -> None:
-        c = self.counters
-        trouble = c.dropped_queue_full + c.decode_errors + c.bad_keys + c.mismatched_keys + self.engine.refused_components
-        totals = self.engine.counter_totals()
-        gaps, errors = totals.seq_gaps, totals.plugin_errors
-        (log.warning if trouble or errors or c.missed else log.info)(
+        """Totals since start, every minute; a warning when trouble grew during the minute, else info."""
+        c, engine = self.counters, self.engine
+        totals = engine.counter_totals()
+        now = (
+            c.dropped_queue_full, c.decode_errors, c.bad_keys, c.mismatched_keys, engine.refused_components,
+            totals.out_of_order, totals.seq_jumps, engine.refused_future, totals.seq_gaps, c.missed,
+            totals.plugin_errors, c.publish_errors,
+        )
+        grew = now != self._trouble_logged
+        self._trouble_logged = now
+        (log.warning if grew else log.info)(
             "%d components; received %d, dropped (queue full) %d, undecodable %d, bad keys %d, "
-            "key/payload mismatch %d, components refused %d, sequence gaps %d, missed (not recoverable) %d, "
-            "plug-in errors %d, queries %d, router losses %d",
-            len(self.engine.components), c.received, c.dropped_queue_full, c.decode_errors, c.bad_keys,
-            c.mismatched_keys, self.engine.refused_components, gaps, c.missed, errors, c.queries, c.router_losses,
+            "key/payload mismatch %d, components refused %d, out of order %d, seq jumps %d, clock ahead %d, "
+            "sequence gaps %d, missed (not recoverable) %d, plug-in errors %d, publish errors %d; resyncs %d, "
+            "agent restarts %d (components), queries %d, router losses %d",
+            len(engine.components), c.received, *now, totals.resyncs, totals.agent_restarts, c.queries,
+            c.router_losses,
         )
 
     async def _tick(self) -> None:

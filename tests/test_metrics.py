@@ -29,7 +29,7 @@ from qbfd.common.metrics import MetricsServer, listen_address
 from qbfd.common.schema import Observation, decode_estimate, decode_fleet_state, decode_robot_state, encode
 from qbfd.common.transport import free_tcp_port
 from qbfd.diagnoser.config import load_config
-from qbfd.diagnoser.metrics import LEVELS, LoopLagProbe, register
+from qbfd.diagnoser.metrics import LEVELS, DiagnoserCollector, LoopLagProbe, register
 from qbfd.diagnoser.recombination import LEVEL_RANK
 from qbfd.diagnoser.service import DiagnoserService
 from tests.live import ROOT, client, qbfd_process, router, wait_for
@@ -132,6 +132,26 @@ def test_server_binds_exactly_the_address_given_and_releases_it():
 def _observation(robot, component, seq, metrics, t=None):
     return Observation(robot=robot, component=component, seq=seq, t=time.time() if t is None else t, interval=1.0,
                        alive=True, metrics=metrics)
+
+
+def test_a_scrape_of_some_names_collects_only_the_parts_that_serve_them(monkeypatch):
+    """?name[]=qbfd_components reads the health part alone: no component series are built for it."""
+    clock = [1000.0]
+    with router() as endpoint, client(endpoint) as session:
+        service = DiagnoserService(session, load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1}),
+                                   clock=lambda: clock[0])
+        registry = CollectorRegistry()
+        register(service, registry)
+        for i in range(50):
+            obs = _observation("r1", f"c{i}", 0, NORMAL)
+            service._handle("obs", keys.obs_key("r1", f"c{i}"), encode(obs), clock[0])
+        built = []
+        real = DiagnoserCollector._components
+        monkeypatch.setattr(DiagnoserCollector, "_components", lambda self: built.append(1) or real(self))
+        some = generate_latest(registry.restricted_registry(["qbfd_components", "qbfd_queue_depth"])).decode()
+        assert "qbfd_components 50.0" in some and "qbfd_component_p_failure" not in some and not built
+        everything = generate_latest(registry).decode()
+        assert everything.count("qbfd_component_p_failure{") == 50 and built
 
 
 def test_diagnoser_exposition_matches_what_it_publishes_and_forgets_with_the_engine():

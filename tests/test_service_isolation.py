@@ -338,3 +338,19 @@ def test_observations_of_known_components_go_before_those_of_new_ones():
     assert estimates[0] == keys.estimate_key("r1", "real")
     assert len(service.engine.components) == 501
     assert service_module.NEWCOMERS_PER_PASS < 500
+
+
+def test_the_counter_line_warns_in_the_minute_a_trouble_count_grew_only(caplog):
+    """An undecodable observation makes the next counter line a warning; the one after, with nothing new, is info."""
+    session = Session()
+    clock = [1000.0]
+    service = service_with(session, clock)
+    caplog.set_level(logging.INFO, logger="qbfd.diagnoser")
+    feed(service, "r1", "a", 0, clock[0])
+    service._log_counters()
+    service._handle("obs", keys.obs_key("r1", "a"), b"\xc1", clock[0])
+    service._log_counters()
+    service._log_counters()
+    lines = [(r.levelname, r.getMessage()) for r in caplog.records if "components; received" in r.getMessage()]
+    assert [level for level, _ in lines] == ["INFO", "WARNING", "INFO"]
+    assert "undecodable 1," in lines[-1][1] and "out of order 0," in lines[-1][1]
