@@ -166,6 +166,8 @@ class DiagnosisEngine:
         self.config = config
         self.settings = config.settings
         self.components: dict[tuple[str, str], Component] = {}
+        #: the same components by robot, then name: a robot's state reads its own, not every component
+        self._by_robot: dict[str, dict[str, Component]] = {}
         self.agents_gone: set[str] = set()
         self.agents_up: set[str] = set()  # a robot whose agent is up is in the fleet, components or not
         self.wall_offset = 0.0  # wall time minus monotonic time; see the module docstring
@@ -313,7 +315,7 @@ class DiagnosisEngine:
         ]
         for i, comp in enumerate(gone):
             with self._totals_lock:
-                del self.components[(comp.robot, comp.name)]
+                self.remove(comp.robot, comp.name)
                 self.forgotten.add(comp.counters)
                 self.forgotten_components += 1
             if i < _FORGET_LOGGED:
@@ -477,6 +479,7 @@ class DiagnosisEngine:
             wanted = loaded.spec.observations if loaded.spec is not None else loaded.compiled.observation_names
             comp.deriver = EvidenceDeriver(wanted)
             self.components[key] = comp
+            self._by_robot.setdefault(robot, {})[name] = comp
             log.info("new component %s/%s: model %s, plug-in %s", robot, name, rule.model.source, rule.plugin)
             if not rule.model.needs_baseline:
                 self._start(comp, now)
@@ -668,7 +671,7 @@ class DiagnosisEngine:
     # ------------------------------------------------------ recombination
     def robots(self) -> list[str]:
         """Robots with a component, named in the configuration, or whose agent is up."""
-        return sorted({r for r, _ in self.components} | set(self.config.config.robots) | self.agents_up)
+        return sorted(self._by_robot.keys() | set(self.config.config.robots) | self.agents_up)
 
     def robot_state(self, robot: str, now: float) -> RobotState:
         return self.robot_states([robot], now)[0]
@@ -679,13 +682,17 @@ class DiagnosisEngine:
         return [self.robot_state_of(robot, comps, now) for robot, comps in groups.items()]
 
     def components_of(self, robots: Iterable[str]) -> dict[str, dict[str, Component]]:
-        """The components of each of ``robots``, by name, in one pass over all of them."""
-        by_robot: dict[str, dict[str, Component]] = {r: {} for r in robots}
-        for (robot, name), comp in list(self.components.items()):
-            group = by_robot.get(robot)
-            if group is not None:
-                group[name] = comp
-        return by_robot
+        """The components of each of ``robots``, by name."""
+        return {r: self._by_robot.get(r, {}) for r in robots}
+
+    def remove(self, robot: str, name: str) -> None:
+        """Drop one component (the caller holds ``_totals_lock`` and keeps its counters if it must)."""
+        del self.components[(robot, name)]
+        group = self._by_robot.get(robot)
+        if group is not None:
+            group.pop(name, None)
+            if not group:
+                del self._by_robot[robot]
 
     def robot_state_of(self, robot: str, comps: dict[str, Component], now: float) -> RobotState:
         """The state of ``robot`` from its components ``comps`` (see :meth:`components_of`)."""

@@ -431,7 +431,7 @@ def restore(
         except Exception as exc:  # one component that does not fit any more starts fresh, the others go on
             log.warning("%s/%s: state not restored, it starts fresh: %s", s.robot, s.component, exc)
             with engine._totals_lock:
-                del engine.components[(s.robot, s.component)]
+                engine.remove(s.robot, s.component)
             continue
         comp.last_seq = s.last_seq
         comp.last_source_t = s.last_source_t
