@@ -83,7 +83,7 @@ class ServiceSettings(_Strict):
     #: An estimate is published at once when its level, detection, diagnosis
     #: or staleness changes, or its p_failure moved by more than this since
     #: the one last published; otherwise at most once per slice (``zenoh
-    #: get`` and the metrics always see the latest step). 0: every step that moves it at all.
+    #: get`` and the metrics always see the latest step). 0: every step is published.
     publish_change: float = Field(default=0.05, ge=0, le=1)
     #: An estimate that nothing changed is published again after this long:
     #: a heartbeat for subscribers; evidence_t says how old its evidence is.

@@ -255,6 +255,7 @@ class DiagnosisEngine:
         last = None if comp is None else comp.published
         return (
             last is None
+            or self.settings.publish_change == 0
             or est.level != last.level
             or est.diagnosis != last.diagnosis
             or est.stale != last.stale

@@ -28,6 +28,7 @@ import asyncio
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -64,6 +65,9 @@ STATES_EVERY = 0.1
 MAX_PUBLISHERS = 2000
 #: Seconds of recombination per publication of the states: robots beyond it wait for the next one.
 STATES_BUDGET = 0.02
+#: The interpreter's thread switch interval in the diagnoser process, s (Python's default is 0.005); in a
+#: flood of 100,000 invented names real observations waited a median of 0.3 s at 0.5 ms, 0.9 s at 5 ms.
+SWITCH_INTERVAL = 0.001
 #: Components the periodic step takes between two turns of the intake: with very many, one
 #: step over them all would hold real estimates back (about 10 ms each chunk).
 TICK_CHUNK = 2000
@@ -226,7 +230,12 @@ class DiagnoserService:
         except (ValueError, zenoh.ZError) as exc:
             query.reply_err(f"bad query: {exc}".encode())
             return
-        for key in list(self._latest):
+        wanted = str(selector)
+        if "*" in wanted:
+            candidates = list(self._latest)
+        else:  # one key asked for (what `qbfd get` and viewers mostly do): looked up, not matched with every key
+            candidates = [wanted] if wanted in self._latest else []
+        for key in candidates:
             if not selector.intersects(zenoh.KeyExpr(key)):
                 continue
             if n_history > 0 and key.endswith("/estimate"):
@@ -744,6 +753,9 @@ def run_forever(
     """Run until SIGINT/SIGTERM (the ``qbfd diagnoser`` command), exposed on ``metrics`` if given, saving to ``state_path``."""
 
     async def main() -> None:
+        # zenoh's threads hand each sample over under the GIL: at Python's default 5 ms switch interval
+        # they wait that long behind a busy loop each time, and a flood backs up real samples behind it
+        sys.setswitchinterval(SWITCH_INTERVAL)
         service = DiagnoserService(session, config, state_path=state_path)
         deadline = _ShutdownDeadline(service.stop)
         for sig in (signal.SIGINT, signal.SIGTERM):

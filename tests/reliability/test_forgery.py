@@ -56,8 +56,10 @@ NORMAL = {"cpu": 1.0, "memory": 1e7, "threads": 1.0}
 
 
 def metric(address: str, name: str, **labels: str) -> float:
-    """The value of one sample of the diagnoser's metrics endpoint (0 when it is not served)."""
-    with urllib.request.urlopen(f"http://{address}/metrics", timeout=5.0) as reply:
+    """The value of one sample of the diagnoser's metrics endpoint (0 when it is not served).
+
+    Asks for that name only: the page of every component's series is costly with thousands of them."""
+    with urllib.request.urlopen(f"http://{address}/metrics?name[]={name}", timeout=5.0) as reply:
         text = reply.read().decode()
     for family in text_string_to_metric_families(text):
         for s in family.samples:
@@ -126,7 +128,9 @@ def _collect(stream, into: list[str]) -> None:
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory) -> Iterator[Stack]:
     config = tmp_path_factory.mktemp("forgery") / "diagnoser.toml"
-    config.write_text(f"[diagnoser]\nwarmup = 2.0\nstale_after = {STALE_AFTER}\nforget_after = {FORGET_AFTER}\n")
+    # every step published (publish_change 0): each real observation's own estimate is what is timed
+    config.write_text(f"[diagnoser]\nwarmup = 2.0\nstale_after = {STALE_AFTER}\nforget_after = {FORGET_AFTER}\n"
+                      "publish_change = 0.0\n")
     address = f"127.0.0.1:{free_tcp_port()}"
     agent_args = ["agent", "--robot", ROBOT, "--min-interval", str(SAMPLE), "--max-interval", str(SAMPLE),
                   "--log-level", "WARNING"]
