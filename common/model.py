@@ -20,7 +20,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, Literal, Mapping, Sequence, Union
+from typing import Annotated, Any, Collection, Literal, Mapping, Sequence, Union
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -416,22 +416,28 @@ class WarmUp:
     ``seconds``, and ends only once ``min_samples`` samples were seen.
     """
 
-    def __init__(self, seconds: float, min_samples: int = 5):
+    def __init__(self, seconds: float, min_samples: int = 5, keep: Collection[str] | None = None):
         self.seconds = seconds
         self.min_samples = min_samples
         self.baseline = Baseline()
         self.started: float | None = None
+        #: the observations recorded (None: all): what compiling the model reads of a baseline, so that
+        #: a component does not keep values of the twenty metrics its model never learns from
+        self.keep = None if keep is None else frozenset(keep)
+        self._taken = 0  # samples added, whatever they carried
 
     def add(self, evidence: Mapping[str, float], alive: bool, t: float) -> None:
         if not alive:
             return
         if self.started is None:
             self.started = t
-        self.baseline.add({k: v for k, v in evidence.items() if k != "alive"})
+        keep = self.keep
+        self.baseline.add({k: v for k, v in evidence.items() if k != "alive" and (keep is None or k in keep)})
+        self._taken += 1
 
     @property
     def samples(self) -> int:
-        return max((self.baseline.count(n) for n in self.baseline.samples), default=0)
+        return max(self._taken, max((self.baseline.count(n) for n in self.baseline.samples), default=0))
 
     def done(self, t: float) -> bool:
         return self.started is not None and t - self.started >= self.seconds and self.samples >= self.min_samples

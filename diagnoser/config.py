@@ -79,7 +79,7 @@ class ServiceSettings(_Strict):
     #: Bounded hand-over from zenoh's threads to the event loop; beyond it samples are dropped and counted.
     queue_size: int = Field(default=200_000, ge=100)
     #: Estimates kept per component for ``?history=N`` queries.
-    history: int = Field(default=300, ge=1)
+    history: int = Field(default=120, ge=1)
     #: An estimate is published at once when its level, detection, diagnosis
     #: or staleness changes, or its p_failure moved by more than this since
     #: the one last published; otherwise at most once per slice (``zenoh

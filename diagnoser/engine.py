@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import zlib
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Iterable
@@ -366,7 +367,7 @@ class DiagnosisEngine:
             return None
         if not comp.rule.model.needs_baseline:
             return f"{robot}/{name}: model {comp.rule.model.source} learns no baseline, nothing to reset"
-        warm = WarmUp(self.settings.warmup, self.settings.warmup_min_samples)
+        warm = self.new_warmup(comp.rule)
         if comp.plugin is None:
             comp.warm, comp.not_running_since, comp.error = warm, None, ""
             what = "its warm-up starts again"
@@ -475,7 +476,7 @@ class DiagnosisEngine:
                 return None
             rule = self.config.rule_for(robot, name)
             comp = Component(robot, name, rule)
-            comp.warm = WarmUp(self.settings.warmup, self.settings.warmup_min_samples)
+            comp.warm = self.new_warmup(rule)
             loaded = rule.model
             wanted = loaded.spec.observations if loaded.spec is not None else loaded.compiled.observation_names
             comp.deriver = EvidenceDeriver(wanted)
@@ -485,6 +486,10 @@ class DiagnosisEngine:
             if not rule.model.needs_baseline:
                 self._start(comp, now)
         return comp
+
+    def new_warmup(self, rule: ResolvedRule) -> WarmUp:
+        """A warm-up for a component of ``rule``, recording only what compiling its model reads."""
+        return WarmUp(self.settings.warmup, self.settings.warmup_min_samples, keep=rule.model.needs_baseline)
 
     def _start(self, comp: Component, now: float) -> bool:
         """Compile the model (with the learned baseline) and create the plug-in; False if that fails."""
@@ -497,13 +502,17 @@ class DiagnosisEngine:
             log.error("%s/%s: %s", comp.robot, comp.name, comp.error)
             return False
         for name, why in result.dropped.items():
-            log.warning("%s/%s: observation %r left out of the model: %s", comp.robot, comp.name, name, why)
+            # info, not warning: a server without topics has no message rate, every time, by design
+            log.info("%s/%s: observation %r left out of the model: %s", comp.robot, comp.name, name, why)
         comp.plugin = plugin
         comp.deriver.use_model(result.model)
         comp.last_step = now
         if comp.rule.model.needs_baseline and self.settings.adapt_every > 0:
             comp.adapted = comp.warm.baseline.window(self.settings.adapt_window)
-            comp.last_adapt = now
+            # components that started together (a fleet, a restart) adapt at different moments, not
+            # all in the same slice: a fixed share of the period by their name
+            share = zlib.crc32(f"{comp.robot}/{comp.name}".encode()) / 2**32
+            comp.last_adapt = now - share * self.settings.adapt_every
         return True
 
     def _adapt(self, comp: Component, evidence: dict[str, float], estimate: Estimate, now: float) -> None:
@@ -512,7 +521,8 @@ class DiagnosisEngine:
             return
         if estimate.level != "OK" or estimate.p_failure >= self.settings.adapt_p_failure or evidence.get("alive") == 0.0:
             return
-        comp.adapted.add({k: v for k, v in evidence.items() if k != "alive"})
+        needed = comp.warm.keep if comp.warm is not None and comp.warm.keep is not None else ()
+        comp.adapted.add({k: v for k, v in evidence.items() if k in needed})
         if now - comp.last_adapt < self.settings.adapt_every:
             return
         comp.last_adapt = now

@@ -366,8 +366,8 @@ def _baseline(state: WarmUpState, max_samples: int | None = None) -> Baseline:
     return baseline
 
 
-def _restore_warmup(engine: DiagnosisEngine, state: WarmUpState, now: float) -> WarmUp:
-    warm = WarmUp(engine.settings.warmup, engine.settings.warmup_min_samples)
+def _restore_warmup(engine: DiagnosisEngine, state: WarmUpState, now: float, comp: Component) -> WarmUp:
+    warm = engine.new_warmup(comp.rule)
     warm.baseline = _baseline(state)
     warm.started = None if state.elapsed is None else now - state.elapsed
     return warm
@@ -395,10 +395,10 @@ def _install(engine: DiagnosisEngine, comp: Component, s: ComponentState, now: f
         and s.model_digest == model_digest(comp.rule.model)
     )
     if s.relearn is not None:
-        comp.relearn = _restore_warmup(engine, s.relearn, now)
+        comp.relearn = _restore_warmup(engine, s.relearn, now, comp)
     elif not same_rule:
         # the configuration changed: the old model keeps diagnosing until the new one has its baseline
-        comp.relearn = WarmUp(engine.settings.warmup, engine.settings.warmup_min_samples)
+        comp.relearn = engine.new_warmup(comp.rule)
         log.info(
             "%s/%s: rule changed since the state was saved (%s %s, now %s %s): learning a baseline for the new one",
             s.robot, s.component, s.plugin, s.model_source, comp.rule.plugin, comp.rule.model.source,
@@ -427,7 +427,7 @@ def restore(
             if s.model is not None and s.belief is not None:
                 _install(engine, comp, s, now)
             elif s.warmup is not None and comp.plugin is None:
-                comp.warm = _restore_warmup(engine, s.warmup, now)
+                comp.warm = _restore_warmup(engine, s.warmup, now, comp)
         except Exception as exc:  # one component that does not fit any more starts fresh, the others go on
             log.warning("%s/%s: state not restored, it starts fresh: %s", s.robot, s.component, exc)
             with engine._totals_lock:
