@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.installed
 
 BENCH_STAMP := $(VENV)/.installed-bench
 
-.PHONY: install test demo bench clean
+.PHONY: install test demo bench soak clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,13 +34,21 @@ $(BENCH_STAMP): $(STAMP)
 	touch $(BENCH_STAMP)
 
 # speed, as ratios against a baseline measured side by side in the same run;
-# figures in bench/results.json
+# figures in bench/results.json (the agent and detection benchmarks install
+# Debian's prometheus and prometheus-process-exporter when missing)
 bench: $(BENCH_STAMP)
 	$(PY) -m qbfd.bench.filter
 	$(PY) -m qbfd.bench.diagnoser
 	$(PY) -m qbfd.bench.recombination
 	$(PY) -m qbfd.bench.receive
 	$(PY) -m qbfd.agent.bench
+	$(PY) -m qbfd.bench.agent
+	$(PY) -m qbfd.bench.detection
+
+# 100 robots x 10 components at 1 Hz through one diagnoser for 10 minutes, failures injected (MINUTES=10)
+MINUTES ?= 10
+soak: $(STAMP)
+	$(PY) -m qbfd.bench.soak --minutes $(MINUTES)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build *.egg-info
