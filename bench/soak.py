@@ -55,7 +55,7 @@ RSS_GROWTH_TARGET = 0.10
 
 
 #: What the soak reads of the diagnoser's metrics (asked for by name: the page of every component is large).
-READ = ("qbfd_observations_applied_total", "qbfd_observation_seq_gaps_total", "qbfd_observations_missed_total",
+READ = ("qbfd_observations_received_total", "qbfd_observations_applied_total", "qbfd_observation_seq_gaps_total", "qbfd_observations_missed_total",
         "qbfd_queue_dropped_total", "qbfd_event_loop_lag_seconds_bucket", "qbfd_components")
 
 
@@ -199,6 +199,7 @@ def run(minutes: float, robots: int, components: int, seed: int = 1, log=print) 
     result = {
         "minutes": minutes, "robots": robots, "components": robots * components,
         "observations_published": fleet_summary.get("published", 0),
+        "observations_received": total(ended, "qbfd_observations_received_total"),
         "observations_applied": total(ended, "qbfd_observations_applied_total"),
         "seq_gaps": total(ended, "qbfd_observation_seq_gaps_total"),
         "missed": total(ended, "qbfd_observations_missed_total"),

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import tomllib
-from collections import deque
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -27,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from qbfd.common.compiled import ROW_SUM_TOLERANCE, CompiledModel, CompiledObservation
 from qbfd.common.errors import ModelError
+from qbfd.common.ring import FloatRing
 
 NAME_PATTERN = r"^[A-Za-z_][A-Za-z0-9_.-]*$"
 
@@ -390,12 +390,12 @@ class Baseline:
                 raise ValueError(f"baseline: {name}: non-finite value {value!r}")
             values = self.samples.get(name)
             if values is None:
-                values = self.samples[name] = [] if self.max_samples is None else deque(maxlen=self.max_samples)
+                values = self.samples[name] = [] if self.max_samples is None else FloatRing(maxlen=self.max_samples)
             values.append(value)
 
     def window(self, max_samples: int) -> "Baseline":
         """A copy that keeps adapting: the latest ``max_samples`` of each observation."""
-        return Baseline({n: deque(v, maxlen=max_samples) for n, v in self.samples.items()}, max_samples)
+        return Baseline({n: FloatRing(v, maxlen=max_samples) for n, v in self.samples.items()}, max_samples)
 
     def value(self, name: str) -> float | None:
         values = self.samples.get(name)

@@ -56,7 +56,6 @@ import math
 import os
 import threading
 import time
-from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -68,6 +67,7 @@ from qbfd.common import keys
 from qbfd.common.compiled import CompiledModel
 from qbfd.common.errors import QbfdError
 from qbfd.common.model import Baseline, LoadedModel, WarmUp
+from qbfd.common.ring import FloatRing
 from qbfd.common.schema import Estimate
 from qbfd.diagnoser.plugins import PluginEstimate, create
 
@@ -254,7 +254,7 @@ def _observations(loaded: LoadedModel) -> frozenset[str]:
 
 
 def _samples(baseline: Baseline, names: frozenset[str]) -> dict[str, list[float]]:
-    # list() of a deque is one C call: the loop takes the copy, the thread packs it
+    # a copy taken on the loop, packed by the thread
     return {n: list(v) for n, v in baseline.samples.items() if n in names}
 
 
@@ -362,7 +362,7 @@ def _baseline(state: WarmUpState, max_samples: int | None = None) -> Baseline:
     baseline = Baseline(max_samples=max_samples)
     for name, packed in state.samples.items():
         values = _unpack(packed).tolist()
-        baseline.samples[name] = values if max_samples is None else deque(values, maxlen=max_samples)
+        baseline.samples[name] = values if max_samples is None else FloatRing(values, maxlen=max_samples)
     return baseline
 
 

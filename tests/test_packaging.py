@@ -78,9 +78,12 @@ def test_wheel_holds_one_package_with_every_module_and_data_file(dist: Path):
     assert len(list(dist.glob("qbfd-*.tar.gz"))) == 1
     names = set(zipfile.ZipFile(wheel).namelist())
     assert {n.split("/")[0] for n in names} == {"qbfd", wheel.name.split("-py3")[0] + ".dist-info"}
+    # what the repository holds, not what a run left beside it (bench/results.json is an output)
+    tracked = {ROOT / line for line in subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                                                       check=True).stdout.splitlines()}
     expected = {f"{FLOORS[folder].replace('.', '/')}/{p.relative_to(ROOT / folder)}"
                 for folder in FLOORS for p in (ROOT / folder).rglob("*")
-                if p.is_file() and p.suffix in {".py", ".toml", ".json"} and "__pycache__" not in p.parts}
+                if p in tracked and p.suffix in {".py", ".toml", ".json"} and "__pycache__" not in p.parts}
     expected |= {"qbfd/agent/README.md"}
     expected |= {f"qbfd/web/static/{p.name}" for p in (ROOT / "web" / "static").iterdir()}  # the page, no build step
     assert {"qbfd/web/static/index.html", "qbfd/web/static/app.js", "qbfd/web/static/style.css"} <= expected

@@ -37,6 +37,9 @@ def test_without_evidence_a_failure_stays_a_failure_and_a_returning_agent_needs_
     """Agent killed: the crash and the never-running component keep diagnosis and p_failure, STALE, failed in the robot; a new agent's observations, not old ones, make components OK."""
     run_dir = tmp_path / "run"
     received = Received()
+    # every step published: the STALE estimate is compared with the last one heard before the agent went
+    config = tmp_path / "diagnoser.toml"
+    config.write_text("[diagnoser]\npublish_change = 0.0\n")
 
     def latest(since: float) -> dict:
         return {e.component: e for e in received.after(since)}
@@ -47,7 +50,8 @@ def test_without_evidence_a_failure_stays_a_failure_and_a_returning_agent_needs_
     with router() as endpoint, client(endpoint) as session, qbfd_process(
         "sim", "robot", "--robot", ROBOT, "--connect", endpoint, "--run-dir", str(run_dir)
     ), qbfd_process(
-        "diagnoser", "--connect", endpoint, "--warmup", "4", "--stale-after", "3", "--no-state", "--log-level", "WARNING"
+        "diagnoser", "--connect", endpoint, "--config", str(config), "--warmup", "4", "--stale-after", "3", "--no-state",
+        "--log-level", "WARNING",
     ):
         sub = session.declare_subscriber(f"qbfd/{ROBOT}/*/estimate", received)
         agent = agent_args(ROBOT, endpoint, run_dir, extra=("--watch", f"{GHOST}=pid:99999999"))

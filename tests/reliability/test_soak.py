@@ -14,7 +14,7 @@ pytestmark = pytest.mark.slow
 def test_two_minutes_of_a_hundred_robots_lose_nothing_and_diagnose_every_injected_failure():
     result = run(minutes=2.0, robots=100, components=10, seed=7)
     print("\n", {k: v for k, v in result.items() if k != "missed_injections"})
-    assert result["observations_applied"] > 0.9 * result["observations_published"]
+    assert result["observations_received"] == result["observations_published"]
     assert result["seq_gaps"] == 0 and result["dropped"] == 0 and result["missed"] == 0
     assert result["injections"] >= 10
     assert result["missed_injections"] == [], "every injected failure diagnosed while it lasted"
