@@ -28,11 +28,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: $STATE_DIRECTORY, $XDG_STATE_HOME/qbfd or ~/.local/state/qbfd)",
     )
     state.add_argument("--no-state", action="store_true", help="keep nothing: every start warms up anew")
+    split = parser.add_argument_group(
+        "splitting a fleet over several processes (docs/performance.md)",
+        "Without these flags the diagnoser diagnoses every robot and publishes the fleet. A shard takes the "
+        "observations, agent tokens and baseline resets of its own robots only, publishes their estimates and "
+        "states, and keeps a state file of its own (in the same --state-dir); the fleet comes from --fleet or "
+        "--fleet-only.",
+    )
+    split.add_argument(
+        "--shard", metavar="I/N", default=None,
+        help="diagnose shard I of N (0 <= I < N): the robots whose name's CRC-32 is I modulo N",
+    )
+    split.add_argument(
+        "--robots", metavar="GLOB", default=None,
+        help="diagnose the robots whose name matches GLOB (fnmatch: * ? [...]; a plain name subscribes to that "
+        "robot's keys only); with --shard, the robots that match both",
+    )
+    fleet = split.add_mutually_exclusive_group()
+    fleet.add_argument(
+        "--fleet", action="store_true",
+        help="with --shard or --robots: also recombine and publish qbfd/fleet from the robot states every shard "
+        "publishes (several such processes may run, as hot standbys: they publish the same fleet)",
+    )
+    fleet.add_argument(
+        "--fleet-only", action="store_true",
+        help="diagnose no robot: only recombine and publish qbfd/fleet from the robot states the shards publish",
+    )
     metrics.add_arguments(parser, example_port=9464)
     transport.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    from qbfd.diagnoser.shards import Role
+
+    role = Role.from_flags(args.shard, args.robots, args.fleet, args.fleet_only)  # before zenoh and numpy load
+
     from qbfd.diagnoser.config import load_config
     from qbfd.diagnoser.service import run_forever
     from qbfd.diagnoser.state import FILE_NAME, default_state_dir
@@ -48,8 +78,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         session = transport.session_from_args(args)
         try:
-            state_path = None if args.no_state else (args.state_dir or default_state_dir()) / FILE_NAME
-            run_forever(session, config, metrics=server, state_path=state_path)
+            state_name = None if args.no_state else role.state_file_name(FILE_NAME)
+            state_path = None if state_name is None else (args.state_dir or default_state_dir()) / state_name
+            run_forever(session, config, metrics=server, state_path=state_path, role=role)
         finally:
             session.close()
     finally:

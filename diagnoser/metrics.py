@@ -103,8 +103,9 @@ class DiagnoserCollector(Collector):
                 p_failure.add_metric([rs.robot], rs.p_failure)
                 for name in LEVELS:
                     level.add_metric([rs.robot, name], 1.0 if rs.level == name else 0.0)
-            fleet_p.add_metric([], fleet.p_failure)
-            fleet_n.add_metric([], fleet.expected_failed)
+            if fleet is not None:  # None in a shard: the fleet is recombined by the process started with --fleet
+                fleet_p.add_metric([], fleet.p_failure)
+                fleet_n.add_metric([], fleet.expected_failed)
         yield from (p_failure, level, fleet_p, fleet_n)
 
     def _health(self) -> Iterator[Metric]:
@@ -138,6 +139,16 @@ class DiagnoserCollector(Collector):
             "qbfd_observations_missed",
             "observations zenoh could not fetch again from their agent's cache (lost for good)",
             value=c.missed,
+        )
+        yield CounterMetricFamily(
+            "qbfd_observations_not_owned", "observations of robots another shard owns (--shard, --robots), left to it",
+            value=c.not_owned,
+        )
+        yield CounterMetricFamily(
+            "qbfd_states_refused",
+            "robot states heard for the fleet and not used: undecodable, not their key's robot, or of a robot this "
+            "process owns too",
+            value=c.refused_states,
         )
         yield GaugeMetricFamily("qbfd_router_connected", "1 while the diagnoser's session has a router", value=int(bool(service.routers)))
         yield CounterMetricFamily("qbfd_router_losses", "times the diagnoser lost its last router", value=c.router_losses)

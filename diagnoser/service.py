@@ -20,6 +20,12 @@ or a detection changes (at most a third of the time, see :meth:`_drain`), hints 
 ``qbfd/<robot>/<component>/hint``.
 Queryable: every one of those keys (wildcards included) from the latest
 values; ``?history=N`` on estimate keys returns the last N estimates.
+
+A :class:`~qbfd.diagnoser.shards.Role` other than the default splits this
+between processes: a shard takes only the observations, agent tokens and
+baseline resets of its own robots and publishes their estimates and states;
+the fleet comes from a process that recombines the robot states all of
+them publish (``--fleet``, ``--fleet-only``).
 """
 
 from __future__ import annotations
@@ -42,11 +48,19 @@ from zenoh.ext import AdvancedSubscriber, HistoryConfig, Miss, RecoveryConfig, d
 from qbfd.common import keys
 from qbfd.common.errors import DecodeError, InvalidNameError
 from qbfd.common.logs import RateLimitedLog, worth_logging
-from qbfd.common.schema import Estimate, FleetState, RobotState, decode_observation_fast, encode
+from qbfd.common.schema import (
+    Estimate,
+    FleetState,
+    RobotState,
+    decode_observation_fast,
+    decode_robot_state,
+    encode,
+)
 from qbfd.diagnoser import state as state_file
 from qbfd.diagnoser.config import LoadedConfig
 from qbfd.diagnoser.engine import DiagnosisEngine
 from qbfd.diagnoser.history import EstimateHistory
+from qbfd.diagnoser.shards import STALE_AFTER_SLICES, PublishedStates, Role
 
 if TYPE_CHECKING:
     from qbfd.common.metrics import MetricsServer
@@ -75,7 +89,9 @@ TICK_CHUNK = 2000
 UNDECLARE_SECONDS = 0.3
 
 
-def subscribe_observations(session: zenoh.Session, on_sample: Callable[[zenoh.Sample], Any]) -> AdvancedSubscriber:
+def subscribe_observations(
+    session: zenoh.Session, on_sample: Callable[[zenoh.Sample], Any], selector: str = keys.ALL_OBS
+) -> AdvancedSubscriber:
     """The subscriber of every agent's observations.
 
     Zenoh's advanced subscriber delivers each agent publisher's samples in
@@ -87,7 +103,7 @@ def subscribe_observations(session: zenoh.Session, on_sample: Callable[[zenoh.Sa
     """
     return declare_advanced_subscriber(
         session,
-        keys.ALL_OBS,
+        selector,
         on_sample,
         history=HistoryConfig(detect_late_publishers=True),
         recovery=RecoveryConfig(heartbeat=True),
@@ -111,6 +127,11 @@ class ServiceCounters:
     missed: int = 0
     #: times the session lost its last router
     router_losses: int = 0
+    #: observations of robots another shard owns, left to it
+    not_owned: int = 0
+    #: robot states heard for the fleet and not used: undecodable, another robot than their key, or one this
+    #: process owns (two processes own it)
+    refused_states: int = 0
 
     @property
     def decode_errors(self) -> int:
@@ -127,8 +148,11 @@ class DiagnoserService:
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
         state_path: Path | None = None,
+        role: Role | None = None,
     ):
         self.session = session
+        #: which robots this process diagnoses, and whether it publishes the fleet
+        self.role = role or Role()
         self.config = config
         self.settings = config.settings
         self.engine = DiagnosisEngine(config)
@@ -164,7 +188,7 @@ class DiagnoserService:
         self._states_cost = 0.0  # how long that took, s
         self._states_wake = False  # a wake-up of the intake is due for them
         #: the robot and fleet states last published, read by the metrics endpoint's thread
-        self.states: tuple[tuple[RobotState, ...], FleetState] | None = None
+        self.states: tuple[tuple[RobotState, ...], FleetState | None] | None = None
         self._stop: asyncio.Event | None = None
         self._declared: list[Any] = []
         #: where the engine's components are saved and restored from (None: nowhere)
@@ -176,6 +200,11 @@ class DiagnoserService:
         self._router_lost_at: float | None = None
         #: the trouble counters of the last counter line: a warning only when one grew since
         self._trouble_logged: tuple[int, ...] = (0,) * 12
+        #: the robot states the shards publish, when this process recombines the fleet from them
+        self._published = (
+            PublishedStates(STALE_AFTER_SLICES * self.settings.slice, self.settings.forget_after)
+            if self.role.recombines_published else None
+        )
 
     # --------------------------------------------------------- zenoh side
     def _enqueue(self, kind: str, key: Any, payload: bytes) -> None:
@@ -197,6 +226,19 @@ class DiagnoserService:
 
     def _on_observation(self, sample: zenoh.Sample) -> None:
         self._enqueue("obs", str(sample.key_expr), sample.payload.to_bytes())
+
+    def _on_owned_observation(self, sample: zenoh.Sample) -> None:
+        """A shard's callback: observations of robots it does not own are counted and left, before the queue."""
+        key = str(sample.key_expr)
+        if not self.role.owns_key(key):
+            self.counters.not_owned += 1
+            return
+        self._enqueue("obs", key, sample.payload.to_bytes())
+
+    def _on_robot_state(self, sample: zenoh.Sample) -> None:
+        """A robot state another process published, for the fleet; deleted (its robot forgotten): empty."""
+        payload = sample.payload.to_bytes() if sample.kind == zenoh.SampleKind.PUT else b""
+        self._enqueue("state", str(sample.key_expr), payload)
 
     def _on_miss(self, miss: Miss) -> None:
         """Zenoh callback: observations its recovery could not fetch again; the engine counts them as seq gaps too."""
@@ -220,6 +262,8 @@ class DiagnoserService:
             query.reply_err(f"a baseline reset names one component: {exc}".encode())
             return
         if reset is not None:
+            if not self.role.owns(reset[0]):
+                return  # the robot's own shard answers
             # answered by the loop, which owns the engine; the query stays open until then
             self._enqueue("reset", query, "/".join(reset).encode())
             return
@@ -323,9 +367,14 @@ class DiagnoserService:
                          key, self.counters.publish_errors)
             return False
 
-    def _emit_states(self, now: float) -> tuple[list[RobotState], FleetState]:
-        """Publish every robot's state and the fleet's; recombined only for robots whose components changed."""
+    def _emit_states(self, now: float) -> tuple[list[RobotState], FleetState | None]:
+        """Publish every robot's state and the fleet's; recombined only for robots whose components changed.
+
+        A shard publishes its own robots only, and the fleet only if its role says so.
+        """
         robots = self.engine.robots()
+        if not self.role.everything:
+            robots = [r for r in robots if self.role.owns(r)]  # the configuration names every shard's
         cached = self._robot_states
         changed = [r for r in robots if r in self._dirty_robots or r not in cached]
         # recombined within a budget: robots left over stay due (their last state re-stamped meanwhile),
@@ -360,13 +409,60 @@ class DiagnoserService:
             self._latest[key] = payload
             self._publish(key, payload)
         self._robot_states = {rs.robot: rs for rs in robot_states}
+        if not self.role.everything:
+            # forgotten, or its agent gone without a component: the fleet is recombined elsewhere, from what
+            # was published, and forgets the robot too
+            for robot in cached.keys() - self._robot_states.keys():
+                self._latest.pop(keys.state_key(robot), None)
+                self._publish_delete(keys.state_key(robot))
+        fleet = self._emit_fleet(robot_states, now) if self.role.publishes_fleet else None
+        self.states = (tuple(robot_states), fleet)  # one assignment: a reader sees the old pair or the new
+        self._dirty_states = bool(left)
+        return robot_states, fleet
+
+    def _emit_fleet(self, robot_states: list[RobotState], now: float) -> FleetState:
+        """Recombine and publish the fleet: from this process's robot states, and the others' as they published them."""
+        if self._published is not None:
+            # the others' never include this process's robots (_heard_state): each robot once, by name as the engine's
+            robot_states = sorted([*robot_states, *self._published.current(now)], key=lambda rs: rs.robot)
         fleet = self.engine.fleet_state(robot_states, now)
         payload = encode(fleet)
         self._latest[keys.FLEET_KEY] = payload
         self._publish(keys.FLEET_KEY, payload)
-        self.states = (tuple(robot_states), fleet)  # one assignment: a reader sees the old pair or the new
-        self._dirty_states = bool(left)
-        return robot_states, fleet
+        return fleet
+
+    def _heard_state(self, key: str, payload: bytes, now: float) -> None:
+        """A robot state another process published (empty: deleted, its robot forgotten), kept for the fleet."""
+        assert self._published is not None
+        try:
+            robot = keys.parse_key(key).robot
+        except InvalidNameError:
+            robot = None
+        if robot is None:
+            self.counters.refused_states += 1
+            return
+        if self.role.owns(robot):
+            # this process's own puts never come back (Locality.REMOTE): another process owns the robot too
+            self.counters.refused_states += 1
+            self._errors("owned twice", "another diagnoser publishes the state of %s, which this one owns: give the "
+                         "processes disjoint --shard and --robots", robot, level=logging.WARNING, exc_info=False)
+            return
+        if not payload:
+            if self._published.remove(robot):
+                self._dirty_states = True
+            return
+        try:
+            state = decode_robot_state(payload)
+        except DecodeError as exc:
+            self.counters.refused_states += 1
+            self._errors("robot state", "refused the robot state on %.200s: %s", key, exc, level=logging.WARNING,
+                         exc_info=False)
+            return
+        if state.robot != robot:
+            self.counters.refused_states += 1
+            return
+        if self._published.put(state, now):
+            self._dirty_states = True
 
     def _forget(self, now: float) -> None:
         """Components the engine forgets leave the answers to queries too; so do robots left with none."""
@@ -394,6 +490,13 @@ class DiagnoserService:
                     except Exception:
                         self._errors("undeclare", "undeclaring the publisher of %s failed", k)
         self._dirty_states = True
+
+    def _publish_delete(self, key: str) -> None:
+        try:
+            self.session.delete(key, congestion_control=zenoh.CongestionControl.DROP)
+        except Exception:
+            self.counters.publish_errors += 1
+            self._errors("publish", "deleting %s failed", key)
 
     def _router(self, zid: str, up: bool, now: float) -> None:
         """A router connection opened or closed: while there is none, nothing comes in and nothing goes out."""
@@ -481,12 +584,15 @@ class DiagnoserService:
         if kind == "router":
             self._router(key, payload == b"1", now)
             return
+        if kind == "state":
+            self._heard_state(key, payload, now)
+            return
         if kind == "agent":
             try:
                 parsed = keys.parse_key(key)
             except InvalidNameError:
                 return
-            if parsed.kind == "agent" and parsed.robot:
+            if parsed.kind == "agent" and parsed.robot and self.role.owns(parsed.robot):
                 log.info("agent of %s %s", parsed.robot, "is up" if payload == b"1" else "is gone")
                 for est in self.engine.agent_alive(parsed.robot, payload == b"1", now):
                     self._emit_estimate(est)
@@ -669,17 +775,27 @@ class DiagnoserService:
         self._stop = asyncio.Event()
         self._restore()  # before anything is declared: the first query is answered from it
         s = self.session
-        observations = subscribe_observations(s, self._on_observation)
-        self._declared = [
-            s.info.declare_transport_events_listener(self._on_transport, history=True),
-            observations.sample_miss_listener(self._on_miss),
-            observations,
-            s.liveliness().declare_subscriber(keys.ALL_AGENTS, self._on_agent, history=True),
+        role = self.role
+        self._declared = [s.info.declare_transport_events_listener(self._on_transport, history=True)]
+        if not role.fleet_only:
+            on_sample = self._on_observation if role.everything else self._on_owned_observation
+            observations = subscribe_observations(s, on_sample, role.observations)
+            self._declared += [
+                observations.sample_miss_listener(self._on_miss),
+                observations,
+                s.liveliness().declare_subscriber(role.agents, self._on_agent, history=True),
+            ]
+        if role.recombines_published:
+            # not this session's own puts: its robots' states are taken as computed
+            self._declared.append(
+                s.declare_subscriber(keys.ALL_STATES, self._on_robot_state, allowed_origin=zenoh.Locality.REMOTE))
+        self._declared += [
             s.declare_queryable(f"{keys.PREFIX}/**", self._on_query),
-            # last: whoever sees it (qbfd watch) may ask at once
+            # last: whoever sees it (qbfd watch) may ask at once; a key shared by every shard
+            # (zenoh reports it gone when the last one leaves)
             s.liveliness().declare_token(keys.DIAGNOSER_KEY),
         ]
-        log.info("diagnoser running: %s", self.config.source)
+        log.info("diagnoser running: %s; diagnosing %s", self.config.source, role.describe())
         if ready:
             ready()
         tasks = [asyncio.create_task(self._drain()), asyncio.create_task(self._tick())]
@@ -748,15 +864,20 @@ class _ShutdownDeadline:
 
 
 def run_forever(
-    session: zenoh.Session, config: LoadedConfig, metrics: MetricsServer | None = None, state_path: Path | None = None
+    session: zenoh.Session,
+    config: LoadedConfig,
+    metrics: MetricsServer | None = None,
+    state_path: Path | None = None,
+    role: Role | None = None,
 ) -> None:
-    """Run until SIGINT/SIGTERM (the ``qbfd diagnoser`` command), exposed on ``metrics`` if given, saving to ``state_path``."""
+    """Run until SIGINT/SIGTERM (the ``qbfd diagnoser`` command), exposed on ``metrics`` if given, saving to
+    ``state_path``, in ``role`` (default: every robot and the fleet)."""
 
     async def main() -> None:
         # zenoh's threads hand each sample over under the GIL: at Python's default 5 ms switch interval
         # they wait that long behind a busy loop each time, and a flood backs up real samples behind it
         sys.setswitchinterval(SWITCH_INTERVAL)
-        service = DiagnoserService(session, config, state_path=state_path)
+        service = DiagnoserService(session, config, state_path=state_path, role=role)
         deadline = _ShutdownDeadline(service.stop)
         for sig in (signal.SIGINT, signal.SIGTERM):
             # signal.signal, not the loop's handler: its Python handler runs between two

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import pytest
+import zenoh
 from zenoh.ext import (
     CacheConfig,
     HistoryConfig,
@@ -40,7 +41,15 @@ from zenoh.ext import (
 from qbfd.common import keys
 from qbfd.common.client import query
 from qbfd.common.errors import ConfigError
-from qbfd.common.schema import Estimate, FleetState, Observation, RobotState, decode_observation, encode
+from qbfd.common.schema import (
+    Estimate,
+    FleetState,
+    Observation,
+    RobotState,
+    decode_fleet_state,
+    decode_observation,
+    encode,
+)
 from qbfd.common.transport import free_tcp_port, make_config, open_session
 from tests.live import ROOT, debian_tool, stop_group, wait_for
 
@@ -478,6 +487,36 @@ def test_the_diagnoser_fetches_an_agents_cached_observations_through_the_list(de
             d.undeclare()
         diagnoser.close()
         agent.close()
+
+
+def test_a_fleet_process_reads_the_states_diagnosers_put_and_delete_through_the_list(deployment):
+    """A `qbfd diagnoser --fleet-only` with the diagnoser's identity recombines the running diagnoser's state of r1
+    into the fleet it answers; a robot state another diagnoser session puts (a shard) joins it, and leaves it at
+    once when that session deletes it (a shard that forgot the robot), long before it would go stale."""
+    endpoint, directory = deployment["endpoint"], deployment["dir"]
+    fleet_process, output = start("diagnoser", "--fleet-only", "--zenoh-config", str(directory / "diagnoser.json5"),
+                                  "--connect", endpoint, "--no-state", "--log-level", "WARNING")
+    shard = open_session("client", connect=[endpoint], config_file=directory / "diagnoser.json5")
+    viewer = deployment["viewer"]
+
+    def fleets() -> list[FleetState]:
+        assert fleet_process.poll() is None, output.text()
+        replies = viewer.get(keys.FLEET_KEY, timeout=2.0, consolidation=zenoh.ConsolidationMode.NONE)
+        return [decode_fleet_state(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+
+    try:
+        wait_for(lambda: len(f := fleets()) == 2 and all("r1" in x.robots for x in f), 30,
+                 "the diagnoser's fleet and the fleet process's, both with r1", interval=0.2)
+        state = RobotState(robot="r9", t=time.time(), p_failure=0.0, level="OK", detection="ok",
+                           components={"a": "OK"}, failed=[], stale=[])
+        shard.put(keys.state_key("r9"), encode(state))
+        wait_for(lambda: any(f.robots.get("r9") == "OK" for f in fleets()), 15, "r9 in the fleet process's fleet")
+        shard.delete(keys.state_key("r9"))
+        wait_for(lambda: (f := fleets()) and not any("r9" in x.robots for x in f), 4,
+                 "r9 out of the fleet (it would go stale after 5 s, and be forgotten after 600)", interval=0.2)
+    finally:
+        shard.close()
+        stop_group(fleet_process)
 
 
 # ------------------------------------------------------------------ secrets
