@@ -41,8 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     split.add_argument(
         "--robots", metavar="GLOB", default=None,
-        help="diagnose the robots whose name matches GLOB (fnmatch: * ? [...]; a plain name subscribes to that "
-        "robot's keys only); with --shard, the robots that match both",
+        help="diagnose the robots whose name matches GLOB (fnmatch: * ? [...]; without ? and [...] the "
+        "subscriptions are narrowed to those robots' keys); with --shard, the robots that match both",
     )
     fleet = split.add_mutually_exclusive_group()
     fleet.add_argument(

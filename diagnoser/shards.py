@@ -9,7 +9,8 @@ A process started with ``--shard I/N`` owns the robots whose name's CRC-32
 (of its ASCII bytes) is I modulo N: the same on every host, every Python
 and every run, unlike :func:`hash`, which is salted per process. One
 started with ``--robots GLOB`` owns the robots whose name matches the glob
-(:func:`fnmatch.fnmatchcase`); given both, it owns the robots that match
+(:func:`fnmatch.fnmatchcase`; a plain name, or one with ``*``, narrows
+its subscriptions too); given both, it owns the robots that match
 both, so a site's robots can be split again over several processes. Every
 other robot's observations, agent tokens and baseline resets are left to
 the process that owns it.
@@ -165,18 +166,28 @@ class Role:
 
     # ------------------------------------------------------ subscriptions
     @property
-    def _one_robot(self) -> str | None:
-        return self.robots if self.robots is not None and not _is_glob(self.robots) else None
+    def _robot_chunk(self) -> str:
+        """The robot chunk of the key expressions to subscribe to: as narrow as zenoh's wildcards can say the glob.
+
+        A plain name is itself; ``*`` within a name is zenoh's ``$*`` (any characters within one chunk), so
+        ``site1-*`` selects ``qbfd/site1-$*/...`` and the routers forward no other site's observations;
+        a glob with ``?`` or ``[...]`` has no such form: every robot's (``*``), the glob decides on arrival.
+        """
+        glob = self.robots
+        if glob is None or "?" in glob or "[" in glob:
+            return "*"
+        glob = re.sub(r"\*+", "*", glob)
+        return "*" if glob == "*" else glob.replace("*", "$*")
 
     @property
     def observations(self) -> str:
-        """What to subscribe to for observations: one robot's when ``--robots`` names one, else all."""
-        return keys.obs_pattern(self._one_robot) if self._one_robot else keys.ALL_OBS
+        """What to subscribe to for observations (:attr:`_robot_chunk`)."""
+        return f"{keys.PREFIX}/{self._robot_chunk}/*/obs"
 
     @property
     def agents(self) -> str:
         """Which agents' liveliness tokens to follow, likewise."""
-        return keys.agent_key(self._one_robot) if self._one_robot else keys.ALL_AGENTS
+        return f"{keys.PREFIX}/{self._robot_chunk}/agent"
 
     # ------------------------------------------------------------- words
     def describe(self) -> str:

@@ -98,6 +98,8 @@ def test_what_a_role_owns_subscribes_to_and_keeps_its_state_in():
     assert both.publishes_fleet and both.recombines_published
     one = Role(robots="r3")
     assert one.observations == "qbfd/r3/*/obs" and one.agents == "qbfd/r3/agent"
+    assert Role(robots="site1-**").observations == "qbfd/site1-$*/*/obs" and Role(robots="*").agents == keys.ALL_AGENTS
+    assert Role(robots="a*b*").agents == "qbfd/a$*b$*/agent" and Role(robots="r?").observations == keys.ALL_OBS
     assert one.owns_key("qbfd/r3/a/obs") and not one.owns_key("qbfd/r33/a/obs") and not one.owns_key("qbfd")
     fleet = Role(fleet_only=True)
     assert fleet.publishes_fleet and not any(fleet.owns(n) for n in names)
@@ -347,13 +349,21 @@ def owned(robot: str, flags: tuple[str, ...]) -> bool:
     return "--robots" not in args or fnmatch.fnmatchcase(robot, args["--robots"])
 
 
+def arrives(robot: str, flags: tuple[str, ...]) -> bool:
+    """Whether the robot's observations reach the process at all: a glob of names and ``*`` narrows its
+    subscription (zenoh's ``$*`` is fnmatch's ``*`` within a key chunk), one with ``?`` or ``[...]`` cannot."""
+    glob = dict(zip(flags[::2], flags[1::2])).get("--robots", "*")
+    return "?" in glob or "[" in glob or fnmatch.fnmatchcase(robot, glob)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("flags", [("--shard", "0/2"), ("--robots", "r[25]"), ("--robots", "r3"),
+@pytest.mark.parametrize("flags", [("--shard", "0/2"), ("--robots", "r[25]"), ("--robots", "r3"), ("--robots", "*3"),
                                    ("--robots", "r*", "--shard", "1/3")])
 def test_a_shard_publishes_and_answers_nothing_of_robots_it_does_not_own(tmp_path, flags):
     """Observations and agent tokens of every robot: estimates and states come only for the robots the flags own,
-    no fleet at all; the others' observations are counted as not owned (not even received for a plain name); a
-    baseline reset of a robot it does not own gets no answer from it."""
+    no fleet at all; the others' observations are counted as not owned (those it subscribed to: a glob of names
+    and * narrows that); a baseline reset of a robot it does not own gets no answer from it."""
+    # shard 0/2: r4-r7; a glob of two names; a plain name and *3 narrow the subscriptions to r3's keys
     config = tmp_path / "diagnoser.toml"
     config.write_text(CONFIG)
     address = f"127.0.0.1:{free_tcp_port()}"
@@ -376,8 +386,7 @@ def test_a_shard_publishes_and_answers_nothing_of_robots_it_does_not_own(tmp_pat
                                 congestion_control=block)
             time.sleep(0.02)  # a pace, not a synchronisation
         others = [r for r in ROBOTS if r not in mine]
-        narrowed = flags == ("--robots", "r3")  # subscribed to r3's keys only: the others' never arrive
-        expected_not_owned = 0 if narrowed else 30 * len(COMPONENTS) * len(others)
+        expected_not_owned = 30 * len(COMPONENTS) * len([r for r in others if arrives(r, flags)])
         last = {(r, c, 29) for r in mine if r != IDLE for c in COMPONENTS}
         wait_for(lambda: last <= set(heard.snapshot()[0]) and
                  metric(address, "qbfd_observations_not_owned_total") == expected_not_owned, 20,
