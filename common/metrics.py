@@ -22,7 +22,7 @@ from typing import NamedTuple
 
 from qbfd.common.errors import ConfigError
 
-__all__ = ["FLAG", "MetricsServer", "add_arguments", "listen_address"]
+__all__ = ["FLAG", "MetricsServer", "add_arguments", "listen_address", "read_metric"]
 
 FLAG = "--metrics"
 
@@ -127,3 +127,22 @@ class MetricsServer:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+
+
+def read_metric(address: str, name: str, timeout: float = 5.0, **labels: str) -> float:
+    """One sample of the endpoint at ``HOST:PORT``: ``name`` with ``labels`` (0 when it is not served).
+
+    For tests and benchmarks reading a running service; raises OSError when nothing answers at ``address``.
+    Asks for that name only: the page of every component's series is costly with thousands of them.
+    """
+    import urllib.request
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    with urllib.request.urlopen(f"http://{address}/metrics?name[]={name}", timeout=timeout) as reply:
+        text = reply.read().decode()
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name == name and all(sample.labels.get(k) == v for k, v in labels.items()):
+                return sample.value
+    return 0.0

@@ -20,16 +20,15 @@ import signal
 import sys
 import threading
 import time
-import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import msgpack
 import pytest
 import zenoh
-from prometheus_client.parser import text_string_to_metric_families
 
 from qbfd.common import keys
+from qbfd.common.metrics import read_metric
 from qbfd.common.schema import (
     MAX_MESSAGE_BYTES,
     Estimate,
@@ -56,16 +55,8 @@ NORMAL = {"cpu": 1.0, "memory": 1e7, "threads": 1.0}
 
 
 def metric(address: str, name: str, **labels: str) -> float:
-    """The value of one sample of the diagnoser's metrics endpoint (0 when it is not served).
-
-    Asks for that name only: the page of every component's series is costly with thousands of them."""
-    with urllib.request.urlopen(f"http://{address}/metrics?name[]={name}", timeout=5.0) as reply:
-        text = reply.read().decode()
-    for family in text_string_to_metric_families(text):
-        for s in family.samples:
-            if s.name == name and all(s.labels.get(k) == v for k, v in labels.items()):
-                return s.value
-    return 0.0
+    """The value of one sample of the diagnoser's metrics endpoint (0 when it is not served)."""
+    return read_metric(address, name, **labels)
 
 
 def serving(address: str) -> bool:
