@@ -17,6 +17,7 @@ import sys
 import threading
 import time
 import zlib
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 
 import pytest
@@ -25,7 +26,8 @@ import zenoh
 from qbfd.common import keys
 from qbfd.common.errors import ConfigError, DecodeError
 from qbfd.common.schema import Estimate, FleetState, Observation, RobotState, decode, encode
-from qbfd.common.transport import free_tcp_port
+from qbfd.common.client import query
+from qbfd.common.transport import free_tcp_port, open_session
 from qbfd.diagnoser.shards import PublishedStates, Role, parse_shard, shard_of
 from tests.live import ROOT, client, qbfd_process, router, stop_group, wait_for
 from tests.reliability.test_floods import HEALTHY, LOOP
@@ -456,3 +458,53 @@ def test_the_fleet_process_shows_a_stopped_shards_robots_stale_and_drops_a_forgo
     # 5 slices without a state (plus the slice the fleet is published on), not the 15 s a component takes
     assert took < 5.0 + 3.0
     assert fleet.robots == {gone: "STALE", stays: "OK"} and fleet.level == "STALE"
+
+
+@pytest.mark.slow
+def test_a_router_per_site_shards_per_router_and_the_fleet_on_a_central_router(tmp_path):
+    """Site routers A and B connected to a central one; A's robots diagnosed by `--robots 'a-*'` on A, B's by two
+    shards of `--robots 'b-*'` on B, the fleet by `--fleet-only` on the central router: a viewer there sees every
+    robot's state and the whole fleet, and a site shard takes no other site's observations."""
+    config = tmp_path / "diagnoser.toml"
+    config.write_text("[diagnoser]\nwarmup = 0.0\nwarmup_min_samples = 1\n")
+    common = ("--config", str(config), "--no-state", "--log-level", "WARNING")
+    sites = {"a": ["a-r1", "a-r2"], "b": ["b-r1", "b-r4"]}  # b-r1 in shard 1 of 2, b-r4 in shard 0
+    assert [zlib.crc32(r.encode()) % 2 for r in sites["b"]] == [1, 0]
+    metrics = {name: f"127.0.0.1:{free_tcp_port()}" for name in ("a", "b0", "b1")}
+    heard = Heard()
+    with ExitStack() as stack:
+        central = stack.enter_context(router())
+        site = {}
+        for name in sites:
+            site[name] = f"tcp/127.0.0.1:{free_tcp_port()}"
+            stack.callback(open_session("router", connect=[central], listen=[site[name]]).close)
+        stack.enter_context(qbfd_process("diagnoser", "--connect", site["a"], "--robots", "a-*",
+                                         "--metrics", metrics["a"], *common))
+        for i in (0, 1):
+            stack.enter_context(qbfd_process("diagnoser", "--connect", site["b"], "--robots", "b-*", "--shard",
+                                             f"{i}/2", "--metrics", metrics[f"b{i}"], *common))
+        stack.enter_context(qbfd_process("diagnoser", "--connect", central, "--fleet-only", *common))
+        agents = {name: stack.enter_context(client(site[name])) for name in sites}
+        viewer = stack.enter_context(client(central))
+        subscribers = heard.listen(viewer)
+        tokens = [agents[name].liveliness().declare_token(keys.agent_key(r)) for name, rs in sites.items() for r in rs]
+        everyone = {r: "OK" for rs in sites.values() for r in rs}
+        deadline, seq, put = time.monotonic() + 40, 0, {r: 0 for r in everyone}
+        while not (heard.snapshot()[2] and heard.snapshot()[2][-1].robots == everyone):
+            assert time.monotonic() < deadline, f"the whole fleet OK at the centre (last: {heard.snapshot()[2][-1:]})"
+            seq += 1
+            for name, robots in sites.items():
+                for robot in robots:
+                    for component in ("x", "y"):
+                        agents[name].put(keys.obs_key(robot, component), encode(observation(robot, component, seq)))
+                        put[robot] += 1
+            time.sleep(0.1)  # the agents' period
+        states = {k for k, m in query(viewer, "qbfd/*/state") if isinstance(m, RobotState)}
+        not_owned = {name: metric(address, "qbfd_observations_not_owned_total") for name, address in metrics.items()}
+        for s in subscribers + tokens:
+            s.undeclare()
+    assert states == {keys.state_key(r) for r in everyone}
+    assert set(heard.snapshot()[1]) == set(everyone)
+    assert not_owned["a"] == 0, "site A's shard subscribed to a-* only: no other robot's observation reached it"
+    # each of B's shards leaves the other's robot: at most what was put of it, so none of A's came
+    assert 0 < not_owned["b0"] <= put["b-r1"] and 0 < not_owned["b1"] <= put["b-r4"]
