@@ -2,7 +2,7 @@
 
 ::
 
-    python -m qbfd.bench.shards [--robots 40] [--components 25] [--rate 12000] [--seconds 15] [--rounds 3] [--quick]
+    python -m qbfd.bench.shards [--robots 40] [--components 25] [--rate 20000] [--seconds 10] [--rounds 5] [--quick]
 
 A router (``qbfd router``) and a load generator run in processes of their
 own; the generator puts valid observations of ``robots x components``
@@ -20,8 +20,9 @@ creates every component, the observations applied per second
 are read from the metrics endpoints over ``--seconds``, with the puts the
 generator made meanwhile and each process's CPU (``/proc/PID/stat``). The
 figure is the ratio two / one of the observations handled per second, the
-medians over rounds; when the offered load is above what one process
-handles, it says how much a second process on this machine adds.
+medians over rounds, and round by round; the offered load is above what
+either set-up handles, so it says how much a second process on this
+machine adds.
 """
 
 from __future__ import annotations
@@ -180,10 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m qbfd.bench.shards", description=__doc__.splitlines()[0])
     parser.add_argument("--robots", type=int, default=40)
     parser.add_argument("--components", type=int, default=25, help="per robot")
-    parser.add_argument("--rate", type=float, default=12000.0, help="observations put per second")
-    parser.add_argument("--seconds", type=float, default=15.0, help="the measurement window of each run")
+    parser.add_argument("--rate", type=float, default=20000.0, help="observations put per second")
+    parser.add_argument("--seconds", type=float, default=10.0, help="the measurement window of each run")
     parser.add_argument("--warm-in", type=float, default=3.0, help="seconds after every component is created")
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="a smoke test: a small load, short runs, one round")
     parser.add_argument("--results", type=Path, default=RESULTS, help="the results file (default bench/results.json)")
     args = parser.parse_args(argv)
@@ -220,6 +221,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in SETUPS
     }
     ratio = figures["two"]["handled_per_s"] / figures["one"]["handled_per_s"]
+    # each round's two set-ups ran back to back, under the same noise: their ratio, round by round
+    per_round = [b["handled_per_s"] / a["handled_per_s"] for a, b in zip(runs["one"], runs["two"])]
     data = {
         "components": args.robots * args.components,
         "robots": args.robots,
@@ -229,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
         "cpus": os.cpu_count(),
         "setups": figures,
         "two_vs_one_handled": ratio,
+        "two_vs_one_per_round": per_round,
     }
     path = record("shards", data, args.results)
     print(f"one diagnoser against two shards: {data['components']:,} components of {args.robots} robots, "
@@ -240,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append([name, f["offered_per_s"], f["handled_per_s"], f["dropped_per_s"],
                      " + ".join(f"{c:.2f}" for c in f["cpu_per_process"])])
     print(table(rows))
-    print(f"two shards handle x{ratio:.2f} the observations one process does; figures in {path}")
+    print(f"two shards handle x{ratio:.2f} the observations one process does (round by round: "
+          f"{', '.join(f'x{r:.2f}' for r in per_round)}); figures in {path}")
     return 0
 
 

@@ -22,4 +22,5 @@ def test_quick_shards_bench_records_what_both_setups_handled(tmp_path, capsys):
         assert setup["offered_per_s"] > 0 and setup["handled_per_s"] > 0, name
         assert len(setup["cpu_per_process"]) == processes
     assert math.isfinite(section["two_vs_one_handled"]) and section["two_vs_one_handled"] > 0
+    assert len(section["two_vs_one_per_round"]) == section["rounds"] == 1
     assert "two shards handle" in capsys.readouterr().out
