@@ -77,6 +77,8 @@ STATES_EVERY = 0.1
 #: Keys with a declared publisher (a put through one costs 0.7 µs, a session put 3 µs); beyond, session
 #: puts: declaring one costs the more the more there are (60 µs at 2,000, 0.5 ms at 12,000 on this machine).
 MAX_PUBLISHERS = 2000
+#: The intake hands the loop over at least this often (s) while a backlog lasts.
+YIELD_SECONDS = 0.01
 #: Seconds of recombination per publication of the states: robots beyond it wait for the next one.
 STATES_BUDGET = 0.02
 #: The interpreter's thread switch interval in the diagnoser process, s (Python's default is 0.005); in a
@@ -626,6 +628,7 @@ class DiagnoserService:
             self._wake.clear()
             self._wake_pending = False
             handled = 0
+            since = time.monotonic()
             while self._queue:
                 kind, key, payload = self._queue.popleft()
                 if kind == "obs" and self._new_component(key):
@@ -638,8 +641,11 @@ class DiagnoserService:
                     continue
                 self._handle_safely(kind, key, payload)
                 handled += 1
-                if handled % 2000 == 0:
-                    await asyncio.sleep(0)  # let the ticker and shutdown run during a flood
+                if handled % 32 == 0 and time.monotonic() - since > YIELD_SECONDS:
+                    # the ticker, the states, queries' resets and shutdown run between: a backlog
+                    # of observations never holds them for longer than this
+                    await asyncio.sleep(0)
+                    since = time.monotonic()
             for _ in range(min(NEWCOMERS_PER_PASS, len(self._newcomers))):
                 self._handle_safely(*self._newcomers.popleft())
             if self._newcomers:
