@@ -470,6 +470,7 @@ def measure(n: int, args: argparse.Namespace, endpoint: str, session: Any, expor
             "scrape_failures": failures, "exporter_groups": page_groups,
             # process-exporter walks every process of the host at each scrape to find its groups' members
             "host_processes": sum(1 for entry in os.listdir("/proc") if entry.isdigit()),
+            "load_1m": os.getloadavg()[0],
             "targets_met": bool(ratios["agent_vs_exporter"] is not None
                                 and ratios["agent_vs_exporter"] <= TARGETS["agent_vs_exporter"]
                                 and figures["agent"]["rss_mib"] < TARGETS["rss_mib"]),

@@ -316,7 +316,7 @@ def inject(slot: Slot, kind: str, estimates: Estimates, alerts: AlertPoller, tim
     evaluated = next((active_at - wall for _, failure, active_at in rate_alerts
                       if failure == kind and active_at is not None), None)
     return {"kind": kind, "component": slot.name, "t": wall, "latency_s": found,
-            "prometheus_active_at_s": evaluated,
+            "prometheus_active_at_s": evaluated, "load_1m": os.getloadavg()[0],
             "qbfd_first_diagnosis": first_diagnosis, "prometheus_first_alert": first_alert}
 
 
