@@ -163,11 +163,14 @@ def real_incarnation(heard: Heard, component: str) -> int | None:
 
 
 def real_lags(heard: Heard, component: str, since: float) -> tuple[list[float], int, int]:
-    """For the real agent's observations of ``component`` after ``since``: the delay from the observation
-    reaching the client to its estimate reaching it, how many got an estimate, how many there were."""
+    """For the real agent's observations of ``component`` after ``since`` (and over 1 s ago: a younger one may
+    still have its estimate on the way): the delay from the observation reaching the client to its estimate
+    reaching it, how many got an estimate, how many there were."""
     observations, estimates, _ = heard.snapshot()
     agent = real_incarnation(heard, component)
-    real = {o.seq: at for at, o in observations if o.component == component and at >= since and o.incarnation == agent}
+    until = time.monotonic() - 1.0
+    real = {o.seq: at for at, o in observations
+            if o.component == component and since <= at <= until and o.incarnation == agent}
     answered: dict[int, float] = {}
     for at, est in estimates:
         if est.component == component and est.obs_seq in real and est.obs_seq not in answered:
