@@ -74,6 +74,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from qbfd.bench.results import RESULTS, record, table
+from qbfd.sim.workloads.base import wait_until
 from qbfd.common.process import child_env
 from qbfd.common.transport import free_tcp_port, open_session
 
@@ -172,18 +173,6 @@ def debian_binary(package: str, binary: str) -> str:
         return ensure_debian(package, (binary,))
     except WorkloadError as exc:
         raise SystemExit(f"this benchmark needs Debian's {package}: {exc}") from None
-
-
-def wait_until(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.05) -> Any:
-    """Poll ``predicate`` until it is truthy; RuntimeError naming ``what`` at the deadline."""
-    deadline = time.monotonic() + timeout
-    last = None
-    while time.monotonic() < deadline:
-        last = predicate()
-        if last:
-            return last
-        time.sleep(interval)  # the polling period; the deadline decides
-    raise RuntimeError(f"timed out after {timeout:g} s waiting for {what} (last: {last!r})")
 
 
 def port_open(port: int) -> bool:

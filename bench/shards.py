@@ -40,6 +40,7 @@ from pathlib import Path
 from qbfd.bench.results import RESULTS, record, table
 from qbfd.common.metrics import read_metric
 from qbfd.common.transport import free_tcp_port
+from qbfd.sim.workloads.base import wait_until
 
 #: the load generator: puts observations, every component in turn, at a slow rate that creates them all without
 #: a backlog until told "go", then at the full rate; prints how many it put every time it is asked (a line on stdin)
@@ -94,18 +95,6 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _wait(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            if predicate():
-                return
-        except OSError:  # a metrics endpoint not serving yet
-            pass
-        time.sleep(0.1)  # polling period
-    raise RuntimeError(f"timed out after {timeout} s waiting for {what}")
-
-
 def _run(endpoint: str, config: Path, shards: list[list[str]], args: argparse.Namespace) -> dict[str, float]:
     """One set-up under the offered load: observations applied per second, puts per second, CPU per process."""
     addresses = [f"127.0.0.1:{free_tcp_port()}" for _ in shards]
@@ -120,7 +109,7 @@ def _run(endpoint: str, config: Path, shards: list[list[str]], args: argparse.Na
             stack.callback(_stop, proc)
             procs.append(proc)
         for address in addresses:
-            _wait(lambda: read_metric(address, "qbfd_components") >= 0, 30, f"the diagnoser's metrics on {address}")
+            wait_until(lambda: read_metric(address, "qbfd_components") >= 0, 30, f"the diagnoser's metrics on {address}")
         time.sleep(1.0)  # the subscriptions reach the router (a benchmark, not a test)
         generator = subprocess.Popen(
             [sys.executable, "-c", _GENERATOR, endpoint, str(args.robots), str(args.components), str(args.rate)],
@@ -134,7 +123,7 @@ def _run(endpoint: str, config: Path, shards: list[list[str]], args: argparse.Na
         def created() -> bool:
             return sum(read_metric(a, "qbfd_components") for a in addresses) >= n
 
-        _wait(created, 60, f"{n} components")
+        wait_until(created, 60, f"{n} components")
         generator.stdin.write("go\n")
         generator.stdin.flush()
         generator.stdout.readline()
