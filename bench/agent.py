@@ -71,7 +71,7 @@ import time
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 from qbfd.bench.results import RESULTS, record, table
 from qbfd.sim.workloads.base import wait_until
