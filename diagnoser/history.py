@@ -16,6 +16,7 @@ deterministic.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 
@@ -28,6 +29,7 @@ _NO_SEQ = np.uint64(2**64 - 1)
 _START = 4  # rows allocated first
 
 
+@functools.lru_cache(maxsize=None)  # one per number of states: every new component asks for it
 def _dtype(states: int) -> np.dtype:
     return np.dtype([
         ("t", "f8"), ("p_failure", "f8"), ("evidence_t", "f8"), ("obs_seq", "u8"),
