@@ -49,7 +49,8 @@ whole resident set, and at least 4 MiB a minute), threads or descriptors
 from __future__ import annotations
 
 import math
-from collections import deque
+from array import array
+from bisect import bisect_left
 from collections.abc import Iterable, Mapping
 from typing import TYPE_CHECKING
 
@@ -180,52 +181,123 @@ class _Trend:
     slope is at least ``floor`` per minute in absolute terms (a cache filling
     up by a megabyte a minute is no leak worth an alarm, whatever its share).
     Needs two thirds of the window and two samples in every part.
+
+    Every component adds a sample to three of these at every step, and
+    recomputing the window each time was most of the diagnoser's work at
+    1 Hz. So the window is kept as running sums: a part's slope is the
+    difference of the sums at its ends, which bisection finds, in O(log n)
+    a sample. Times and values are summed relative to the oldest point kept
+    (``_t0``, ``_v0``), so that squares of epoch seconds or of bytes lose no
+    precision; the arrays are cut down to the window once the points before
+    it are half of them. Arrays of doubles: 8 bytes a number, not 32.
     """
 
-    __slots__ = ("window", "floor", "points")
+    __slots__ = ("window", "floor", "_t", "_head", "_t0", "_v0", "_last",
+                 "_n_down", "_st", "_sv", "_stt", "_stv", "_ss")
 
     def __init__(self, window: float, floor: float = 0.0):
         self.window = window
         self.floor = floor
-        self.points: deque[tuple[float, float, float]] = deque()
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget the history (a restarted process, or time that went back)."""
+        self._t = array("d")  # the points' times as they came: parts are cut on these
+        self._head = 0  # the first point in the window
+        self._t0 = self._v0 = self._last = 0.0
+        # running sums: element i sums points 0..i-1 (relative to _t0, _v0); element 0 is nothing
+        self._n_down = array("q", (0,))  # steps that went down
+        self._st = array("d", (0.0,))
+        self._sv = array("d", (0.0,))
+        self._stt = array("d", (0.0,))
+        self._stv = array("d", (0.0,))
+        self._ss = array("d", (0.0,))
+
+    def __len__(self) -> int:
+        """Points in the window."""
+        return len(self._t) - self._head
+
+    def _append(self, t: float, value: float, scale: float, down: int) -> None:
+        dt, dv = t - self._t0, value - self._v0
+        self._t.append(t)
+        self._n_down.append(self._n_down[-1] + down)
+        self._st.append(self._st[-1] + dt)
+        self._sv.append(self._sv[-1] + dv)
+        self._stt.append(self._stt[-1] + dt * dt)
+        self._stv.append(self._stv[-1] + dt * dv)
+        self._ss.append(self._ss[-1] + scale)
+        self._last = value
+
+    def _compact(self) -> None:
+        """Drop the points before the window; sum the others again, relative to the oldest of them."""
+        head, end, sv, ss, n_down = self._head, len(self._t), self._sv, self._ss, self._n_down
+        kept = [
+            (self._t[i], sv[i + 1] - sv[i] + self._v0, ss[i + 1] - ss[i], n_down[i + 1] - n_down[i])
+            for i in range(head, end)
+        ]
+        last = self._last
+        self.clear()
+        self._t0, self._v0 = kept[0][0], kept[0][1]
+        for point in kept:
+            self._append(*point)
+        self._last = last  # exactly as it came, not as recovered from the sums
+
+    def _slope(self, i: int, j: int) -> float:
+        """Least-squares slope per minute of the values of points i..j-1."""
+        n = j - i
+        st = self._st[j] - self._st[i]
+        var_t = (self._stt[j] - self._stt[i]) - st * st / n
+        if var_t <= 0:
+            return 0.0
+        return ((self._stv[j] - self._stv[i]) - st * (self._sv[j] - self._sv[i]) / n) / var_t * 60.0
 
     def add(self, t: float, value: float, scale: float | None = None) -> float | None:
         """The growth at ``t``; ``scale`` (default ``value``) is what the growth is relative to."""
-        points = self.points
-        if points and t <= points[-1][0]:
-            points.clear()  # time went back (a restarted trace): start again
-        points.append((t, value, value if scale is None else scale))
-        while points and t - points[0][0] > self.window:
-            points.popleft()
-        start = points[0][0]
+        if self._t and t <= self._t[-1]:
+            self.clear()  # time went back (a restarted trace): start again
+        if not self._t:
+            self._t0, self._v0 = t, value
+        self._append(t, value, value if scale is None else scale, 1 if self._t and value < self._last else 0)
+        times, head = self._t, self._head
+        while t - times[head] > self.window:
+            head += 1
+        self._head = head
+        if head > 32 and 2 * head > len(times):
+            self._compact()
+            times, head = self._t, 0
+        end = len(times)
+        n = end - head
+        start = times[head]
         span = t - start
-        if len(points) < 6 or span < self.window * 2 / 3:
+        if n < 6 or span < self.window * 2 / 3:
             return None
-        listed = list(points)
-        steps = [b[1] - a[1] for a, b in zip(listed, listed[1:])]
-        if sum(1 for s in steps if s >= 0) < 0.75 * len(steps):
+        # the steps between points in the window (not the one into its first point)
+        down = self._n_down[end] - self._n_down[head + 1]
+        if (n - 1) - down < 0.75 * (n - 1):
             return 0.0
-        parts: tuple[list[tuple[float, float, float]], ...] = tuple([] for _ in range(TREND_PARTS))
-        for point in listed:
-            parts[min(TREND_PARTS - 1, int(TREND_PARTS * (point[0] - start) / span))].append(point)
-        if any(len(part) < 2 for part in parts):
+
+        def part(when: float) -> int:
+            return min(TREND_PARTS - 1, int(TREND_PARTS * (when - start) / span))
+
+        cuts = [head]
+        for k in range(1, TREND_PARTS):
+            # the first point of part k: found by its time, then settled by the formula itself,
+            # so that a point on the boundary falls where the formula puts it
+            lo = cuts[-1]
+            i = bisect_left(times, start + k * span / TREND_PARTS, lo, end)
+            while i > lo and part(times[i - 1]) >= k:
+                i -= 1
+            while i < end and part(times[i]) < k:
+                i += 1
+            cuts.append(i)
+        cuts.append(end)
+        if any(b - a < 2 for a, b in zip(cuts, cuts[1:])):
             return None
-        slope = min(_slope(part) for part in parts)
-        mean_scale = sum(p[2] for p in listed) / len(listed)
+        slope = min(self._slope(a, b) for a, b in zip(cuts, cuts[1:]))
+        mean_scale = (self._ss[end] - self._ss[head]) / n
         if slope < self.floor or slope <= 0 or mean_scale <= 0:
             return 0.0
         return slope / mean_scale
-
-
-def _slope(points: list[tuple[float, float, float]]) -> float:
-    """Least-squares slope of the values of ``(t, value, scale)`` points, per minute."""
-    n = len(points)
-    mean_t = sum(p[0] for p in points) / n
-    mean_v = sum(p[1] for p in points) / n
-    var_t = sum((p[0] - mean_t) ** 2 for p in points)
-    if var_t <= 0:
-        return 0.0
-    return sum((p[0] - mean_t) * (p[1] - mean_v) for p in points) / var_t * 60.0
 
 
 def _progress(evidence: Mapping[str, float]) -> list[float]:
@@ -283,7 +355,7 @@ class EvidenceDeriver:
         out = dict(evidence)
         if evidence.get("alive", 1.0) == 0.0:
             for trend in self.trends.values():
-                trend.points.clear()  # a restarted process starts a new history
+                trend.clear()  # a restarted process starts a new history
             return out
         if self.derive_stall and demand_driven(evidence) and demand_present(evidence):
             measured = _progress(evidence)

@@ -108,3 +108,45 @@ def random_evidence(rng: random.Random, model: dict, steps: int, p_missing: floa
                 ev[o["name"]] = rng.uniform(-10, 110)
         seq.append(ev)
     return seq
+
+
+def trend_growth(
+    points: Sequence[tuple[float, float, float]], window: float, floor: float, parts: int = 4
+) -> tuple[float | None, float | None]:
+    """Growth of a level over the window ending at the last point, recomputed from the points alone.
+
+    ``points`` are ``(t, value, scale)`` in time order; the window is the
+    points within ``window`` s of the last. Written from the definition in
+    :class:`qbfd.common.evidence._Trend`'s docstring: None without two thirds
+    of the window, six points and two points in each of ``parts`` parts by
+    time; 0 unless 3/4 of the steps did not go down and the smallest part's
+    least-squares slope per minute is positive and at least ``floor``; else
+    that slope over the mean scale. Also returns that smallest slope (None
+    when not computed), so that a test can tell a threshold tie.
+    """
+    t_end = points[-1][0]
+    kept = [p for p in points if t_end - p[0] <= window]
+    start = kept[0][0]
+    span = t_end - start
+    if len(kept) < 6 or span < window * 2 / 3:
+        return None, None
+    steps = [b[1] - a[1] for a, b in zip(kept, kept[1:])]
+    if sum(1 for s in steps if s >= 0) < 0.75 * len(steps):
+        return 0.0, None
+    groups: list[list[tuple[float, float, float]]] = [[] for _ in range(parts)]
+    for p in kept:
+        groups[min(parts - 1, int(parts * (p[0] - start) / span))].append(p)
+    if any(len(g) < 2 for g in groups):
+        return None, None
+
+    def slope(g: list[tuple[float, float, float]]) -> float:
+        mt = sum(p[0] for p in g) / len(g)
+        mv = sum(p[1] for p in g) / len(g)
+        var = sum((p[0] - mt) ** 2 for p in g)
+        return sum((p[0] - mt) * (p[1] - mv) for p in g) / var * 60.0 if var > 0 else 0.0
+
+    least = min(slope(g) for g in groups)
+    mean_scale = sum(p[2] for p in kept) / len(kept)
+    if least < floor or least <= 0 or mean_scale <= 0:
+        return 0.0, least
+    return least / mean_scale, least
