@@ -368,6 +368,15 @@ def load_builtin(name: str = "generic") -> ModelSpec:
 
 
 # ---------------------------------------------------------------- baseline
+#: An adapting baseline keeps at most this many values of each observation:
+#: every ``stride``-th sample of the ``adapt_window`` it spans. Its median
+#: and bin shares from 225 values (every 8th of 1,800) are as good as from
+#: all of them for a baseline learned from a few tens; 4 bytes a value kept,
+#: for every component of a fleet, and a full window of 1,800 took half an
+#: hour to fill, so a diagnoser's memory kept growing for that long.
+WINDOW_KEPT = 256
+
+
 @dataclass
 class Baseline:
     """What was seen of each observation during a warm-up of normal operation.
@@ -381,21 +390,42 @@ class Baseline:
     #: Keep only the latest this many samples of each observation (None: all),
     #: for a baseline that keeps adapting after the warm-up.
     max_samples: int | None = None
+    #: Keep every ``stride``-th sample only (see :data:`WINDOW_KEPT`).
+    stride: int = 1
+    #: Samples offered to :meth:`add`, kept or not.
+    offered: int = 0
 
     def add(self, evidence: Mapping[str, float]) -> None:
         """Record one sample of each observation; a non-finite value is refused."""
+        checked = {}
         for name, value in evidence.items():
             value = float(value)
             if not math.isfinite(value):
                 raise ValueError(f"baseline: {name}: non-finite value {value!r}")
+            checked[name] = value
+        self.offered += 1
+        if (self.offered - 1) % self.stride:
+            return
+        for name, value in checked.items():
             values = self.samples.get(name)
             if values is None:
                 values = self.samples[name] = [] if self.max_samples is None else FloatRing(maxlen=self.max_samples)
             values.append(value)
 
-    def window(self, max_samples: int) -> "Baseline":
-        """A copy that keeps adapting: the latest ``max_samples`` of each observation."""
-        return Baseline({n: FloatRing(v, maxlen=max_samples) for n, v in self.samples.items()}, max_samples)
+    @classmethod
+    def adapting(cls, samples: Mapping[str, Any], span: int) -> "Baseline":
+        """A baseline over about the latest ``span`` samples that keeps adapting, starting from ``samples``.
+
+        Every ``stride``-th sample is kept, at most :data:`WINDOW_KEPT` values
+        of each observation; the ones it starts from are kept whole.
+        """
+        stride = -(-span // WINDOW_KEPT)
+        kept = -(-span // stride)
+        return cls({n: FloatRing(v, maxlen=kept) for n, v in samples.items()}, kept, stride)
+
+    def window(self, span: int) -> "Baseline":
+        """A copy that keeps adapting over about the latest ``span`` samples (see :meth:`adapting`)."""
+        return Baseline.adapting(self.samples, span)
 
     def value(self, name: str) -> float | None:
         values = self.samples.get(name)

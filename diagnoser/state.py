@@ -67,7 +67,6 @@ from qbfd.common import keys
 from qbfd.common.compiled import CompiledModel
 from qbfd.common.errors import QbfdError
 from qbfd.common.model import Baseline, LoadedModel, WarmUp
-from qbfd.common.ring import FloatRing
 from qbfd.common.schema import Estimate
 from qbfd.diagnoser.plugins import PluginEstimate, create
 
@@ -358,12 +357,10 @@ def encode(components: list[dict[str, Any]], written: float) -> bytes:
 
 
 # --------------------------------------------------------------- restoring
-def _baseline(state: WarmUpState, max_samples: int | None = None) -> Baseline:
-    baseline = Baseline(max_samples=max_samples)
-    for name, packed in state.samples.items():
-        values = _unpack(packed).tolist()
-        baseline.samples[name] = values if max_samples is None else FloatRing(values, maxlen=max_samples)
-    return baseline
+def _baseline(state: WarmUpState, adapting_over: int | None = None) -> Baseline:
+    """A warm-up's baseline (all it saw), or one that keeps adapting over about ``adapting_over`` samples."""
+    samples = {name: _unpack(packed).tolist() for name, packed in state.samples.items()}
+    return Baseline(samples) if adapting_over is None else Baseline.adapting(samples, adapting_over)
 
 
 def _restore_warmup(engine: DiagnosisEngine, state: WarmUpState, now: float, comp: Component) -> WarmUp:

@@ -207,6 +207,6 @@ def test_baseline_adapts_to_a_new_normal_only_while_confidently_ok(engine):
     feed.run(busier, 1200)
     after = comp.plugin.model.observation("msg_rate").edges
     assert after[1] > 2 * before[1]  # the baseline followed the new rate
-    samples = comp.adapted.count("msg_rate")
-    feed.run(SERVER_BLOCKED, 120)  # deadlocked: none of this joins the baseline
-    assert comp.adapted.count("msg_rate") == samples
+    samples, offered = comp.adapted.count("msg_rate"), comp.adapted.offered
+    feed.run(SERVER_BLOCKED, 120)  # deadlocked: none of this joins the baseline, not even to be left out
+    assert (comp.adapted.count("msg_rate"), comp.adapted.offered) == (samples, offered)

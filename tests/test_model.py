@@ -18,7 +18,7 @@ import pytest
 
 from qbfd.common.compiled import FORMAT, CompiledModel, CompiledObservation
 from qbfd.common.errors import ModelError
-from qbfd.common.model import Baseline, compile_model, load_any, load_builtin, load_model, parse_model, per_slice
+from qbfd.common.model import WINDOW_KEPT, Baseline, compile_model, load_any, load_builtin, load_model, parse_model, per_slice
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -822,3 +822,19 @@ def test_cli_model_compile_matches_compile_model(tmp_path):
     assert proc.returncode == 0
     assert "'load' left out" in proc.stderr
     assert [o["name"] for o in json.loads(proc.stdout)["observations"]] == ["cpu", "rate", "temp"]
+
+
+def test_an_adapting_window_spans_its_samples_keeping_every_stride_th():
+    """1,800 samples spanned with at most WINDOW_KEPT values: every 8th, the newest last, the warm-up's first."""
+    warm = [float(-i) for i in range(24)]
+    window = Baseline.adapting({"cpu": warm}, 1800)
+    assert (window.stride, window.max_samples) == (8, 225) and WINDOW_KEPT >= 225
+    assert list(window.samples["cpu"]) == warm
+    for i in range(5000):
+        window.add({"cpu": float(i)})
+        if i == 99:  # not full yet: the warm-up's values, then every 8th sample from the first
+            assert list(window.samples["cpu"]) == warm + [float(j) for j in range(0, 100, 8)]
+    assert list(window.samples["cpu"]) == [float(j) for j in range(0, 5000, 8)][-225:]
+    assert window.offered == 5000
+    small = Baseline.adapting({}, 100)  # a window under the bound keeps every sample
+    assert (small.stride, small.max_samples) == (1, 100)
