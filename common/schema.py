@@ -23,11 +23,14 @@ still takes every message that does not use them.
 from __future__ import annotations
 
 import math
+import re
 import reprlib
+import sys
 from collections.abc import Callable
 from typing import Annotated, Any, Literal, TypeVar
 
 import msgpack
+import msgspec
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -40,7 +43,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from qbfd.common.errors import DecodeError, InvalidNameError
-from qbfd.common.keys import NAME_PATTERN, validate_name
+from qbfd.common.keys import MAX_NAME_LENGTH, NAME_PATTERN, validate_name
 
 __all__ = [
     "MAX_MESSAGE_BYTES",
@@ -410,10 +413,110 @@ def decode_observation(data: bytes) -> Observation:
     return _decode(data, Observation)
 
 
-#: Entry point for the diagnoser's hot loop.  The generic decoder is already
-#: cheap (one msgpack call, validation in pydantic-core), so it is the same
-#: function for now; callers use this name so that it can be specialised later.
-decode_observation_fast = decode_observation
+# --- the diagnoser's hot path --------------------------------------------------
+#
+# msgspec reads and checks an Observation in one pass, without the
+# intermediate dict: bench/decode.py measures it against msgpack + pydantic on
+# what agents publish.  It only ever accepts: every payload it refuses goes
+# through decode_observation, so that accepting, refusing, the reason and the
+# message stay those of the schema of record, Observation above.  The
+# differential test (tests/test_decode_fast.py) holds the two to the same
+# decisions.
+
+# msgspec has no allow_inf_nan: NaN fails every comparison, and +-inf these bounds
+_WireFinite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
+_WireName = Annotated[str, msgspec.Meta(min_length=1, max_length=MAX_NAME_LENGTH)]
+# no le: msgpack carries no int above 2^64 - 1, and msgspec takes no bound beyond int64
+_WireSeq = Annotated[int, msgspec.Meta(ge=0)]
+
+
+class _WireObservation(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    """:class:`Observation` as msgspec checks it (strict: no bool for a number, no float for an int).
+
+    Names are only length-checked here: msgspec matches a ``pattern`` with
+    one Python ``re`` call per string, 0.3 µs each, which for two dozen
+    metric names costs more than the whole pydantic decode;
+    :func:`_names_valid` checks every name of an observation at once.
+    """
+
+    v: Literal[1]
+    robot: _WireName
+    component: _WireName
+    seq: _WireSeq
+    t: _WireFinite
+    interval: Annotated[float, msgspec.Meta(ge=0, le=MAX_INTERVAL)]
+    alive: bool
+    metrics: Annotated[
+        dict[str, Annotated[float, msgspec.Meta(ge=0, le=MAX_METRIC)]], msgspec.Meta(max_length=MAX_METRICS)
+    ]
+    # UNSET tells an absent incarnation from a nil one, as model_fields_set does
+    incarnation: _WireSeq | None | msgspec.UnsetType = msgspec.UNSET
+
+
+_WIRE_OBSERVATION = msgspec.msgpack.Decoder(_WireObservation)
+#: The ASCII bytes NAME_PATTERN allows: translate() deleting them leaves nothing of a valid name.
+_NAME_BYTES = bytes(c for c in range(128) if re.fullmatch(NAME_PATTERN, chr(c)))
+_DIRECTORY_NAMES = (".", "..")
+
+
+def _names_valid(wire: _WireObservation) -> bool:
+    """Whether robot, component and metric names are what Observation's validators accept.
+
+    Robot and component names are validate_name's (their length is checked
+    already), metric names only NAME_PATTERN's.
+    """
+    robot, component, metrics = wire.robot, wire.component, wire.metrics
+    return (
+        robot not in _DIRECTORY_NAMES
+        and component not in _DIRECTORY_NAMES
+        and "" not in metrics
+        and not "".join((robot, component, *metrics)).encode().translate(None, _NAME_BYTES)
+    )
+
+
+_FIELDS_SET = frozenset(Observation.model_fields)
+_FIELDS_SET_WITHOUT_INCARNATION = _FIELDS_SET - {"incarnation"}
+_new = object.__new__
+_set = object.__setattr__
+
+
+def _observation_of(wire: _WireObservation) -> Observation:
+    """The Observation of checked fields, built as ``model_construct`` does.
+
+    model_construct resolves aliases and defaults field by field in Python,
+    which costs more than msgspec's whole decode; here every field is there
+    and checked, so the four slots of a pydantic model are set directly.
+    """
+    fields = msgspec.structs.asdict(wire)
+    if fields["incarnation"] is msgspec.UNSET:
+        fields["incarnation"] = None
+        fields_set = set(_FIELDS_SET_WITHOUT_INCARNATION)
+    else:
+        fields_set = set(_FIELDS_SET)
+    observation = _new(Observation)
+    _set(observation, "__dict__", fields)
+    _set(observation, "__pydantic_fields_set__", fields_set)
+    _set(observation, "__pydantic_extra__", None)
+    _set(observation, "__pydantic_private__", None)
+    return observation
+
+
+def decode_observation_fast(data: bytes) -> Observation:
+    """:func:`decode_observation` for the diagnoser's hot loop: the same result, for 40 % of its CPU.
+
+    Returns an equal :class:`Observation` for every payload decode_observation
+    accepts, and raises the same DecodeError (reason and message) for every
+    payload it refuses; a refusal costs a failed msgspec pass (about 1 µs)
+    more than decode_observation alone.
+    """
+    try:
+        size = len(data) if type(data) is bytes else memoryview(data).nbytes
+        wire = _WIRE_OBSERVATION.decode(data) if size <= MAX_MESSAGE_BYTES else None
+    except Exception:  # whatever msgspec refuses, and however, decode_observation decides and words it
+        wire = None
+    if wire is not None and _names_valid(wire):
+        return _observation_of(wire)
+    return decode_observation(data)
 
 
 def decode_estimate(data: bytes) -> Estimate:
