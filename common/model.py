@@ -417,11 +417,12 @@ class Baseline:
         """A baseline over about the latest ``span`` samples that keeps adapting, starting from ``samples``.
 
         Every ``stride``-th sample is kept, at most :data:`WINDOW_KEPT` values
-        of each observation; the ones it starts from are kept whole.
+        of each observation; the ones it starts from are kept whole. Its
+        memory is taken at once (a window that adapts fills).
         """
         stride = -(-span // WINDOW_KEPT)
         kept = -(-span // stride)
-        return cls({n: FloatRing(v, maxlen=kept) for n, v in samples.items()}, kept, stride)
+        return cls({n: FloatRing(v, maxlen=kept, full=True) for n, v in samples.items()}, kept, stride)
 
     def window(self, span: int) -> "Baseline":
         """A copy that keeps adapting over about the latest ``span`` samples (see :meth:`adapting`)."""

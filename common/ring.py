@@ -6,7 +6,9 @@ default) of each observation its model learns from, for every component.
 Here a value costs 4 bytes (float32: a baseline is a median and a
 histogram over bins, for which seven significant digits are plenty), and
 the array grows by doubling up to the bound, so a young window costs
-little. It behaves like the ``deque(maxlen=...)`` it replaces where the
+little, or takes the whole bound at once (``full``) where the window is
+sure to fill: memory taken when the window starts, not over the half hour
+it takes to fill. It behaves like the ``deque(maxlen=...)`` it replaces where the
 baseline uses one: ``append``, ``len``, iteration oldest first, ``maxlen``.
 """
 
@@ -22,11 +24,11 @@ _START = 8
 class FloatRing:
     __slots__ = ("maxlen", "_data", "_next", "_count")
 
-    def __init__(self, values: Iterable[float] = (), maxlen: int = 1):
+    def __init__(self, values: Iterable[float] = (), maxlen: int = 1, full: bool = False):
         if maxlen < 1:
             raise ValueError(f"maxlen must be at least 1, not {maxlen}")
         self.maxlen = maxlen
-        self._data = np.empty(0, dtype=np.float32)
+        self._data = np.empty(maxlen if full else 0, dtype=np.float32)
         self._next = 0  # where the next value goes
         self._count = 0
         self.extend(values)

@@ -6,8 +6,12 @@ diagnoser's history would dominate its memory. Here each estimate is one
 row of a numpy structured array (times, probabilities, flags, the index
 of its diagnosis, its posterior in the order of the component's states: 50
 to 90 bytes), plus the message string when it has one, and the bytes are
-made again on a query. The array grows by doubling up to the capacity, so
-a component with a short life costs little. Rows are written in a ring.
+made again on a query. While a component warms up (its estimates have no
+posterior yet) the array grows by doubling, so a component with a short
+life costs little (a flood of invented names); once it is diagnosed it
+takes its whole capacity at once, the memory it keeps from then on, rather
+than over the minutes its history takes to fill: a diagnoser's memory is
+then what it will stay. Rows are written in a ring.
 
 Answers are byte for byte what was published: every field is kept exactly
 (float64 stays float64), and ``encode`` of the rebuilt estimate is
@@ -140,12 +144,12 @@ class EstimateHistory:
         )
 
     def _grow(self) -> None:
-        """Double the table when a new row would not fit and the capacity allows (ring not wrapped yet)."""
+        """Before the ring wraps: the whole capacity once diagnosed, else double when a new row would not fit."""
         rows = self._rows
         assert rows is not None
-        if self._count < len(rows) or len(rows) >= self.capacity:
+        if len(rows) >= self.capacity or (self._count < len(rows) and self._states is None):
             return
-        bigger = np.zeros(min(self.capacity, 2 * len(rows)), dtype=rows.dtype)
+        bigger = np.zeros(self.capacity if self._states is not None else min(self.capacity, 2 * len(rows)), dtype=rows.dtype)
         bigger[: len(rows)] = rows
         self._rows = bigger
         self._messages.extend([""] * (len(bigger) - len(rows)))

@@ -48,13 +48,19 @@ def test_last_n_are_the_published_bytes_oldest_first(seq, capacity, n):
     assert len(history) == len(kept)
 
 
-def test_rows_grow_by_doubling_up_to_the_capacity():
+def test_rows_grow_by_doubling_while_warming_up_and_take_the_capacity_once_diagnosed():
     history = EstimateHistory(300)
+    warming = Estimate(robot="r1", component="a", t=1e9, plugin="qbfd", posterior={}, p_failure=0.0,
+                       detection="ok", diagnosis="ok", level="WARN", stale=False, obs_seq=1)
     est = Estimate(robot="r1", component="a", t=1e9, plugin="qbfd", posterior=_posterior([1, 1, 1, 1, 1]),
                    p_failure=0.8, detection="failure", diagnosis="crash", level="ERROR", stale=False, obs_seq=3)
+    for _ in range(5):
+        history.append(warming)
+    assert len(history._rows) == 8  # 4, then doubled: a short life (an invented name) costs little
     history.append(est)
-    assert len(history._rows) == 4
+    assert len(history._rows) == 300 and len(history) == 6  # diagnosed: what it keeps, at once
     for _ in range(400):
         history.append(est)
     assert len(history._rows) == 300 and len(history) == 300
     assert history._rows.itemsize <= 90  # what a row costs, against ~400 bytes encoded
+    assert history.last(2) == [encode(est)] * 2
