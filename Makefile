@@ -39,6 +39,7 @@ $(BENCH_STAMP): $(STAMP)
 bench: $(BENCH_STAMP)
 	$(PY) -m qbfd.bench.filter
 	$(PY) -m qbfd.bench.diagnoser
+	$(PY) -m qbfd.bench.decode
 	$(PY) -m qbfd.bench.recombination
 	$(PY) -m qbfd.bench.receive
 	$(PY) -m qbfd.bench.shards
