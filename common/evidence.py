@@ -192,7 +192,7 @@ class _Trend:
     it are half of them. Arrays of doubles: 8 bytes a number, not 32.
     """
 
-    __slots__ = ("window", "floor", "_t", "_head", "_t0", "_v0", "_last",
+    __slots__ = ("window", "floor", "_t", "_head", "_t0", "_v0", "_last", "_changed",
                  "_n_down", "_st", "_sv", "_stt", "_stv", "_ss")
 
     def __init__(self, window: float, floor: float = 0.0):
@@ -205,6 +205,7 @@ class _Trend:
         self._t = array("d")  # the points' times as they came: parts are cut on these
         self._head = 0  # the first point in the window
         self._t0 = self._v0 = self._last = 0.0
+        self._changed = 0  # the last point whose value differs from the one before it
         # running sums: element i sums points 0..i-1 (relative to _t0, _v0); element 0 is nothing
         self._n_down = array("q", (0,))  # steps that went down
         self._st = array("d", (0.0,))
@@ -219,6 +220,8 @@ class _Trend:
 
     def _append(self, t: float, value: float, scale: float, down: int) -> None:
         dt, dv = t - self._t0, value - self._v0
+        if self._t and value != self._last:
+            self._changed = len(self._t)
         self._t.append(t)
         self._n_down.append(self._n_down[-1] + down)
         self._st.append(self._st[-1] + dt)
@@ -235,21 +238,13 @@ class _Trend:
             (self._t[i], sv[i + 1] - sv[i] + self._v0, ss[i + 1] - ss[i], n_down[i + 1] - n_down[i])
             for i in range(head, end)
         ]
-        last = self._last
+        last, changed = self._last, max(0, self._changed - head)
         self.clear()
         self._t0, self._v0 = kept[0][0], kept[0][1]
         for point in kept:
             self._append(*point)
-        self._last = last  # exactly as it came, not as recovered from the sums
-
-    def _slope(self, i: int, j: int) -> float:
-        """Least-squares slope per minute of the values of points i..j-1."""
-        n = j - i
-        st = self._st[j] - self._st[i]
-        var_t = (self._stt[j] - self._stt[i]) - st * st / n
-        if var_t <= 0:
-            return 0.0
-        return ((self._stv[j] - self._stv[i]) - st * (self._sv[j] - self._sv[i]) / n) / var_t * 60.0
+        # exactly as they came, not as recovered from the sums
+        self._last, self._changed = last, changed
 
     def add(self, t: float, value: float, scale: float | None = None) -> float | None:
         """The growth at ``t``; ``scale`` (default ``value``) is what the growth is relative to."""
@@ -280,20 +275,38 @@ class _Trend:
             return min(TREND_PARTS - 1, int(TREND_PARTS * (when - start) / span))
 
         cuts = [head]
+        lo = head
+        near = span * 1e-9  # far more than the rounding of part(), far less than any two samples apart
         for k in range(1, TREND_PARTS):
-            # the first point of part k: found by its time, then settled by the formula itself,
-            # so that a point on the boundary falls where the formula puts it
-            lo = cuts[-1]
-            i = bisect_left(times, start + k * span / TREND_PARTS, lo, end)
-            while i > lo and part(times[i - 1]) >= k:
-                i -= 1
-            while i < end and part(times[i]) < k:
-                i += 1
+            # the first point of part k, found by its time; a point within rounding of the
+            # boundary is settled by the formula itself, so that it falls where part() puts it
+            boundary = start + k * span / TREND_PARTS
+            i = bisect_left(times, boundary, lo, end)
+            if (i > lo and boundary - times[i - 1] < near) or (i < end and times[i] - boundary < near):
+                while i > lo and part(times[i - 1]) >= k:
+                    i -= 1
+                while i < end and part(times[i]) < k:
+                    i += 1
+            if i - lo < 2:
+                return None
             cuts.append(i)
-        cuts.append(end)
-        if any(b - a < 2 for a, b in zip(cuts, cuts[1:])):
+            lo = i
+        if end - lo < 2:
             return None
-        slope = min(self._slope(a, b) for a, b in zip(cuts, cuts[1:]))
+        cuts.append(end)
+        if self._changed <= head:
+            return 0.0  # the same value all through the window (threads, descriptors mostly): no slope
+        st, sv, stt, stv = self._st, self._sv, self._stt, self._stv
+        slope = math.inf
+        for k in range(TREND_PARTS):
+            i, j = cuts[k], cuts[k + 1]
+            # least squares from the sums: Σ(t - t̄)(v - v̄) / Σ(t - t̄)², per minute
+            m = j - i
+            sum_t = st[j] - st[i]
+            var_t = (stt[j] - stt[i]) - sum_t * sum_t / m
+            part_slope = ((stv[j] - stv[i]) - sum_t * (sv[j] - sv[i]) / m) / var_t * 60.0 if var_t > 0 else 0.0
+            if part_slope < slope:
+                slope = part_slope
         mean_scale = (self._ss[end] - self._ss[head]) / n
         if slope < self.floor or slope <= 0 or mean_scale <= 0:
             return 0.0
