@@ -150,6 +150,8 @@ class Component:
     #: the estimate last published; ``estimate`` is the latest, published or not (see DiagnosisEngine.due)
     published: Estimate | None = None
     intervals: deque = field(default_factory=lambda: deque(maxlen=20))
+    #: the longest of ``intervals``, kept with them: staleness reads it several times a step
+    longest_interval: float = 0.0
     deriver: EvidenceDeriver | None = None  # derived observations and demand gating (common/evidence.py)
     adapted: Baseline | None = None  # the baseline that keeps adapting after the warm-up
     last_adapt: float = 0.0
@@ -211,6 +213,7 @@ class DiagnosisEngine:
         if not self._in_sequence(comp, obs, now):
             return None
         comp.intervals.append(obs.interval)
+        comp.longest_interval = max(comp.intervals)
         comp.last_seq = obs.seq
         comp.last_source_t = obs.t
         comp.incarnation = obs.incarnation
@@ -567,8 +570,7 @@ class DiagnosisEngine:
         """The configured limit, or three times the longest recent sampling interval (at least 15 s)."""
         if self.settings.stale_after is not None:
             return self.settings.stale_after
-        longest = max(comp.intervals, default=0.0)
-        return max(15.0, 3.0 * longest)
+        return max(15.0, 3.0 * comp.longest_interval)
 
     def _is_stale(self, comp: Component, now: float) -> bool:
         return (

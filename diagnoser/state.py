@@ -434,6 +434,7 @@ def restore(
         comp.last_source_t = s.last_source_t
         comp.incarnation = s.incarnation
         comp.intervals.extend(s.intervals)
+        comp.longest_interval = max(comp.intervals, default=0.0)
         if s.evidence_age is not None:
             comp.last_evidence = now - (s.evidence_age + down)
         comp.last_step = now - (s.step_age + down)
