@@ -3,11 +3,13 @@
 Zenoh delivers samples on its own threads. Their callbacks only append the
 raw bytes to a bounded deque and wake the event loop once per burst (one
 ``call_soon_threadsafe`` per sample is the slowest hand-over measured on this
-machine); when the deque is full, samples are dropped and counted, so memory
-stays bounded whatever the publishers do. All decoding, filtering and
-publishing happens on the event loop; nothing on it blocks on the network
-(puts use congestion control DROP, queries are answered from zenoh's threads
-out of immutable snapshots).
+machine; a zenoh FIFO channel that a thread drains in batches measured no
+cheaper, and no higher a ceiling, than these callbacks: ``python -m
+qbfd.bench.receive --handover``); when the deque is full, samples are dropped
+and counted, so memory stays bounded whatever the publishers do. All
+decoding, filtering and publishing happens on the event loop; nothing on it
+blocks on the network (puts use congestion control DROP, queries are answered
+from zenoh's threads out of immutable snapshots).
 
 Published: ``qbfd/<robot>/<component>/estimate`` at the step that changes its
 level, detection, diagnosis or staleness or moves p_failure by more than
@@ -91,10 +93,8 @@ TICK_CHUNK = 2000
 UNDECLARE_SECONDS = 0.3
 
 
-def subscribe_observations(
-    session: zenoh.Session, on_sample: Callable[[zenoh.Sample], Any], selector: str = keys.ALL_OBS
-) -> AdvancedSubscriber:
-    """The subscriber of every agent's observations.
+def subscribe_observations(session: zenoh.Session, handler: Any, selector: str = keys.ALL_OBS) -> AdvancedSubscriber:
+    """The subscriber of every agent's observations, delivered to ``handler`` (a callable or a zenoh channel).
 
     Zenoh's advanced subscriber delivers each agent publisher's samples in
     order; it fetches those it missed (a gap in their sequence numbers, or a
@@ -106,7 +106,7 @@ def subscribe_observations(
     return declare_advanced_subscriber(
         session,
         selector,
-        on_sample,
+        handler,
         history=HistoryConfig(detect_late_publishers=True),
         recovery=RecoveryConfig(heartbeat=True),
     )
@@ -165,6 +165,10 @@ class DiagnoserService:
         self._queue: deque[tuple[str, Any, bytes]] = deque()
         #: observations of components not tracked yet, taken after the queue (see _drain)
         self._newcomers: deque[tuple[str, Any, bytes]] = deque()
+        #: (robot, component) by observation key, for components the engine tracks only: parsed and validated
+        #: once, not every observation; no larger than the engine's components (see _forget), so invented
+        #: names, which the engine bounds, bound it too
+        self._obs_ids: dict[str, tuple[str, str]] = {}
         self._queue_limit = self.settings.queue_size
         self._wake: asyncio.Event | None = None
         self._wake_pending = False
@@ -469,6 +473,11 @@ class DiagnoserService:
     def _forget(self, now: float) -> None:
         """Components the engine forgets leave the answers to queries too; so do robots left with none."""
         gone = self.engine.forget(now)
+        for comp in gone:
+            self._obs_ids.pop(keys.obs_key(comp.robot, comp.name), None)
+        tracked = self.engine.components
+        if len(self._obs_ids) > len(tracked):  # components that left the engine another way
+            self._obs_ids = {k: ids for k, ids in self._obs_ids.items() if ids in tracked}
         if not gone:
             return
         robots = set(self.engine.robots())
@@ -600,11 +609,15 @@ class DiagnoserService:
                     self._emit_estimate(est)
             return
         self.counters.received += 1
-        try:
-            parsed = keys.parse_key(key)
-        except InvalidNameError:
-            self.counters.bad_keys += 1
-            return
+        ids = self._obs_ids.get(key)
+        known = ids is not None
+        if not known:
+            try:
+                parsed = keys.parse_key(key)
+            except InvalidNameError:
+                self.counters.bad_keys += 1
+                return
+            ids = (parsed.robot, parsed.component)  # type: ignore[assignment]
         try:
             obs = decode_observation_fast(payload)
         except DecodeError as exc:
@@ -613,11 +626,13 @@ class DiagnoserService:
             if worth_logging(self.counters.decode_errors):
                 log.warning("refused observation on %.200s (%d so far): %s", key, self.counters.decode_errors, exc)
             return
-        if (obs.robot, obs.component) != (parsed.robot, parsed.component):
+        if (obs.robot, obs.component) != ids:
             # a payload must not speak for another component than its key
             self.counters.mismatched_keys += 1
             return
         est = self.engine.observe(obs, now)
+        if not known and ids in self.engine.components:
+            self._obs_ids[key] = ids  # type: ignore[assignment]
         if est is not None:
             self._step_estimate(est)
 
@@ -672,6 +687,8 @@ class DiagnoserService:
                 self._states_cost = self._states_at - now
 
     def _new_component(self, key: str) -> bool:
+        if key in self._obs_ids:
+            return False
         parts = key.split("/")
         return len(parts) == 4 and (parts[1], parts[2]) not in self.engine.components
 

@@ -354,3 +354,45 @@ def test_the_counter_line_warns_in_the_minute_a_trouble_count_grew_only(caplog):
     lines = [(r.levelname, r.getMessage()) for r in caplog.records if "components; received" in r.getMessage()]
     assert [level for level, _ in lines] == ["INFO", "WARNING", "INFO"]
     assert "undecodable 1," in lines[-1][1] and "out of order 0," in lines[-1][1]
+
+
+def test_the_parsed_key_cache_holds_tracked_components_only_and_leaves_with_them():
+    """Keys are parsed once per component the engine tracks: names beyond max_components, bad keys and keys whose
+    payload names another component add nothing; a cached key still refuses a payload of another component; a
+    forgotten component leaves the cache, and comes back parsed again."""
+    session = Session()
+    clock = [1000.0]
+    service = service_with(session, clock, max_components=3, forget_after=60.0)
+    for name in ("a", "b", "c", "d", "e"):
+        feed(service, "r1", name, 0, clock[0])
+    assert set(service._obs_ids) == {keys.obs_key("r1", n) for n in ("a", "b", "c")}
+    assert service.engine.refused_components == 2
+    other = Observation(robot="r1", component="b", seq=1, t=clock[0], interval=1.0, alive=True, metrics=NORMAL)
+    service._handle("obs", keys.obs_key("r1", "a"), encode(other), clock[0])  # a's key, b's payload
+    service._handle("obs", "qbfd/r1/x*y/obs", encode(other), clock[0])
+    service._handle("obs", keys.obs_key("r2", "z"), encode(other), clock[0])  # an untracked key, b's payload
+    assert service.counters.mismatched_keys == 2 and service.counters.bad_keys == 1
+    assert len(service._obs_ids) == 3 and keys.obs_key("r2", "z") not in service._obs_ids
+    assert not service._new_component(keys.obs_key("r1", "a")) and service._new_component(keys.obs_key("r1", "d"))
+    clock[0] += 30.0
+    feed(service, "r1", "c", 1, clock[0])  # c stays fresh
+    clock[0] += 45.0  # a and b: 75 s without evidence, stale and beyond forget_after
+    service._forget(clock[0])
+    assert set(service.engine.components) == {("r1", "c")}
+    assert set(service._obs_ids) == {keys.obs_key("r1", "c")}
+    feed(service, "r1", "d", 0, clock[0])  # room again: tracked, so cached
+    assert keys.obs_key("r1", "d") in service._obs_ids and ("r1", "d") in service.engine.components
+
+
+def test_the_parsed_key_cache_never_outgrows_the_engine_whatever_removed_a_component():
+    """A component the engine dropped by another way than forgetting (a restore does) leaves the cache at the
+    next forgetting pass."""
+    session = Session()
+    clock = [1000.0]
+    service = service_with(session, clock)
+    for name in ("a", "b"):
+        feed(service, "r1", name, 0, clock[0])
+    with service.engine._totals_lock:
+        service.engine.remove("r1", "a")
+    service._forget(clock[0])
+    assert set(service._obs_ids) == {keys.obs_key("r1", "b")}
