@@ -2,7 +2,7 @@
 
 ::
 
-    python -m qbfd.bench.pipeline [--seconds 60] [--budget 420] [--generators 2] [--quick] [--results PATH]
+    python -m qbfd.bench.pipeline [--seconds 60] [--budget 300] [--generators 2] [--quick] [--results PATH]
 
 Everything runs on this machine, each part a process of its own: a router
 (``qbfd router`` on a free loopback port), a load generator of
@@ -23,7 +23,8 @@ slowly, until it tracks them all. In this order:
                passing and the lowest failing rate are within 10 %, each
                trial of ``min(10, --seconds)`` s with a diagnoser of its own;
                then the best for ``--seconds`` (15 % less if it fails, and
-               so on), while ``--budget`` s last. A trial passes when the
+               so on while ``--budget`` s last, three times at least). A
+               trial passes when the
                diagnoser's own metrics show zero sequence gaps
                (``qbfd_observation_seq_gaps_total``) and zero drops
                (``qbfd_queue_dropped_total``), every observation put was
@@ -31,9 +32,11 @@ slowly, until it tracks them all. In this order:
                the end), its backlog (put, not applied yet) at the end was at
                most 1 s of the offered load and grew by at most 0.5 s of it
                over the last two thirds, and the generator delivered the
-               rate. A rate that fails is tried once more (see :func:`attempt`);
+               rate. A rate that fails a short trial is tried once more
+               (see :func:`attempt`);
 ``generator``  its own ceiling: every process putting flat out for a few
-               seconds into the counting subscriber below;
+               seconds into the counting subscriber below, which counts what
+               it takes of that meanwhile (its throughput, losses aside);
 ``counting``   the ceiling of a subscriber process whose callback only counts
                (a plain ``declare_subscriber`` of ``qbfd/*/*/obs``), searched
                the same way from twice the sustained rate, trials of
@@ -100,15 +103,17 @@ DECLARED = 2000
 CREATE_RATE = 1000.0
 #: bisection stops once the highest passing and the lowest failing rate are this close (ratio)
 WITHIN = 1.10
-#: a failed full-length trial is run again at this share of its rate
+#: a failed full-length trial is run again at this share of its rate ...
 STEP_DOWN = 0.85
+#: ... at least this many times in all, whatever the budget
+CONFIRMATIONS = 3
 #: a trial the generator did not deliver this share of its rate for says nothing of the process measured
 DELIVERED = 0.98
 #: a trial passes if the backlog at the end is at most this many seconds of the offered load ...
 BACKLOG_S = 1.0
 #: ... and grew by at most this many over the last two thirds of the trial
 BACKLOG_GROWTH_S = 0.5
-#: at most this long for what was put to be applied once the load stops
+#: at most this long for what was put to be applied once the load stops (less for a short backlog)
 DRAIN_S = 30.0
 #: the measurement windows are read this often (s)
 SAMPLE_EVERY = 1.0
@@ -501,8 +506,11 @@ def _window(ctx: Context, d: Diagnoser, rate: float, seconds: float) -> tuple[li
     paused = ctx.load.rate(0)
     stopped = time.monotonic()
     target = samples[0].total("qbfd_observations_applied_total") + paused - samples[0].puts
+    # twice as long as the backlog takes at the offered rate: an observation lost on the way never comes
+    left = target - samples[-1].total("qbfd_observations_applied_total")
     try:
-        wait_until(lambda: d.metric("qbfd_observations_applied_total") >= target, DRAIN_S, "the backlog")
+        wait_until(lambda: d.metric("qbfd_observations_applied_total") >= target,
+                   min(DRAIN_S, 2.0 + 2.0 * left / rate), "the backlog")
         drain = time.monotonic() - stopped
     except WorkloadError:
         drain = math.inf
@@ -526,6 +534,7 @@ def sustain(ctx: Context, rate: float, seconds: float, config: Path) -> dict[str
         return (s.puts - first.puts) - applied_by(s)
 
     third = next(s for s in samples if s.t >= first.t + span / 3)
+    two_thirds = next(s for s in samples if s.t >= first.t + 2 * span / 3)
     applied = applied_end - first.total("qbfd_observations_applied_total")
     figures = {
         "rate": rate,
@@ -536,6 +545,8 @@ def sustain(ctx: Context, rate: float, seconds: float, config: Path) -> dict[str
         "applied": applied,
         "seq_gaps": last.total("qbfd_observation_seq_gaps_total"),
         "dropped": last.total("qbfd_queue_dropped_total"),
+        # applied against put over the last third: below 1 while the backlog grows
+        "keep_up_last_third": (applied_by(last) - applied_by(two_thirds)) / max(1, last.puts - two_thirds.puts),
         "backlog_end_s": backlog(last) / rate,
         "backlog_growth_s": (backlog(last) - backlog(third)) / rate,
         "drain_s": drain,
@@ -591,7 +602,7 @@ def count(ctx: Context, proc: subprocess.Popen, rate: float, seconds: float) -> 
     span = time.monotonic() - start
     put = paused - put0
     try:
-        wait_until(lambda: _counted(proc) - received0 >= put, 5.0, "the counting subscriber")
+        wait_until(lambda: _counted(proc) - received0 >= put, 2.0, "the counting subscriber")
     except WorkloadError:
         pass
     received = _counted(proc) - received0
@@ -645,8 +656,12 @@ class Search:
         return self
 
 
+def _verdict(figures: dict[str, Any]) -> str:
+    return "passed" if figures["passed"] else f"failed ({', '.join(figures['why'])})"
+
+
 def attempt(trial: Callable[[float], dict[str, Any]], rate: float, trials: list[dict[str, Any]],
-            log: Callable[[str], None], what: str = "") -> dict[str, Any]:
+            log: Callable[[str], None]) -> dict[str, Any]:
     """A trial at ``rate``, and a second one if the first lost or fell behind: the rate passes if either does.
 
     On this shared machine another process can hold both cores for a tenth of a second, long enough for
@@ -657,8 +672,7 @@ def attempt(trial: Callable[[float], dict[str, Any]], rate: float, trials: list[
         figures = trial(rate)
         figures["attempt"] = k
         trials.append(figures)
-        verdict = "passed" if figures["passed"] else f"failed ({', '.join(figures['why'])})"
-        log(f"  {rate:>9,.0f}/s{what}: {verdict}")
+        log(f"  {rate:>9,.0f}/s: {_verdict(figures)}")
         if figures["passed"] or "generator" in figures["why"]:
             break
     return figures
@@ -789,11 +803,14 @@ def _phases(ctx: Context, args: argparse.Namespace, log: Callable[[str], None]) 
     config = ctx.config("default")
     log(f"sustained: trials of {probe:g} s over {args.components:,} components, then {args.seconds:g} s")
     search = Search(lambda rate: sustain(ctx, rate, probe, config), started + args.budget).run(args.start, log=log)
-    confirmations = []
+    confirmations: list[dict[str, Any]] = []
     rate = search.passed
-    while rate is not None and (not confirmations or time.monotonic() < started + args.budget):
-        figures = attempt(lambda r: sustain(ctx, r, args.seconds, config), rate, confirmations, log,
-                          f" for {args.seconds:g} s")
+    # one attempt a rate: a long run that fails steps down at once; past the budget, a few more so that the
+    # half load has a rate
+    while rate is not None and (time.monotonic() < started + args.budget or len(confirmations) < CONFIRMATIONS):
+        figures = sustain(ctx, rate, args.seconds, config)
+        confirmations.append(figures)
+        log(f"  {rate:>9,.0f}/s for {args.seconds:g} s: {_verdict(figures)}")
         if figures["passed"]:
             break
         rate = _nice(rate * STEP_DOWN)
@@ -822,14 +839,16 @@ def _phases(ctx: Context, args: argparse.Namespace, log: Callable[[str], None]) 
         "probe_seconds": probe,
         "sustained_per_s": sustained,
         "sustained": confirmed,
-        "search": {"passed": search.passed, "failed": search.failed, "trials": search.trials,
-                   "confirmations": confirmations},
+        "search": {"passed": search.passed, "failed": search.failed, "generator_limited": search.generator_limited,
+                   "trials": search.trials, "confirmations": confirmations},
         "generator_ceiling_per_s": flat_out["offered_per_s"],
         "generator_flat_out": flat_out,
         "counting_ceiling_per_s": counting.passed,
         "counting_generator_limited": counting.generator_limited,
         "counting": {"passed": counting.passed, "failed": counting.failed, "trials": counting.trials},
         "sustained_vs_counting": sustained / counting.passed if sustained and counting.passed else None,
+        "counting_throughput_per_s": flat_out["received_per_s"],
+        "sustained_vs_counting_throughput": sustained / flat_out["received_per_s"] if sustained else None,
         "half_load": half,
         "memory": mem,
         "run_seconds": time.monotonic() - started,
@@ -848,6 +867,7 @@ def report(data: dict[str, Any], path: Path) -> None:
             ["sustained by one diagnoser (obs/s)", data["sustained_per_s"] or "none confirmed"],
             ["counting subscriber ceiling (obs/s)", f"{data['counting_ceiling_per_s'] or 0:,.0f}{limit}"],
             ["ratio diagnoser / counting", f"{ratio:.3f}" if ratio else "-"],
+            ["counted while the generator ran flat out (obs/s)", data["counting_throughput_per_s"]],
             ["generator ceiling, flat out (puts/s)", data["generator_ceiling_per_s"]]]
     if s:
         rows += [["  at the sustained rate: CPU (cores)", s["cpu_cores"]],
@@ -873,8 +893,9 @@ def report(data: dict[str, Any], path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m qbfd.bench.pipeline", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="the confirmation and the half load (default 60)")
-    parser.add_argument("--budget", type=float, default=420.0,
-                        help="seconds the search and its confirmations may take (one confirmation always runs)")
+    parser.add_argument("--budget", type=float, default=300.0,
+                        help=f"seconds the search and its confirmations may take (at least {CONFIRMATIONS} "
+                             "confirmations run, unless one passes first)")
     parser.add_argument("--components", type=int, default=1000, help="names the rate is spread over (default 1,000)")
     parser.add_argument("--start", type=float, default=1000.0, help="the first rate tried, observations/s")
     parser.add_argument("--generators", type=int, default=max(2, os.cpu_count() or 2), help="load generator processes")
