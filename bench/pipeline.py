@@ -22,15 +22,16 @@ slowly, until it tracks them all. In this order:
                doubling from ``--start``, then bisecting until the highest
                passing and the lowest failing rate are within 10 %, each
                trial of ``min(10, --seconds)`` s with a diagnoser of its own;
-               then the best for ``--seconds`` (15 % less if it fails, and
-               so on while ``--budget`` s last, three times at least). A
+               then the best for ``--seconds`` (if it fails, 15 % less or
+               95 % of what it applied, whichever is lower, and so on while
+               ``--budget`` s last, three times at least). A
                trial passes when the
                diagnoser's own metrics show zero sequence gaps
                (``qbfd_observation_seq_gaps_total``) and zero drops
                (``qbfd_queue_dropped_total``), every observation put was
                applied (``qbfd_observations_applied_total``, within 30 s of
                the end), its backlog (put, not applied yet) at the end was at
-               most 1 s of the offered load and grew by at most 0.5 s of it
+               most 1 s of the offered load and grew by at most 2 % of it
                over the last two thirds, and the generator delivered the
                rate. A rate that fails a short trial is tried once more
                (see :func:`attempt`);
@@ -103,7 +104,7 @@ DECLARED = 2000
 CREATE_RATE = 1000.0
 #: bisection stops once the highest passing and the lowest failing rate are this close (ratio)
 WITHIN = 1.10
-#: a failed full-length trial is run again at this share of its rate ...
+#: a failed full-length trial is run again at this share of its rate at most ...
 STEP_DOWN = 0.85
 #: ... at least this many times in all, whatever the budget
 CONFIRMATIONS = 3
@@ -111,8 +112,9 @@ CONFIRMATIONS = 3
 DELIVERED = 0.98
 #: a trial passes if the backlog at the end is at most this many seconds of the offered load ...
 BACKLOG_S = 1.0
-#: ... and grew by at most this many over the last two thirds of the trial
-BACKLOG_GROWTH_S = 0.5
+#: ... and grew over the last two thirds of the trial by at most this share of the offered load (the slope
+#: of a straight line fitted to it: the backlog read once a second goes up and down by a tenth of a second)
+FALLING_BEHIND = 0.02
 #: at most this long for what was put to be applied once the load stops (less for a short backlog)
 DRAIN_S = 30.0
 #: the measurement windows are read this often (s)
@@ -535,6 +537,7 @@ def sustain(ctx: Context, rate: float, seconds: float, config: Path) -> dict[str
 
     third = next(s for s in samples if s.t >= first.t + span / 3)
     two_thirds = next(s for s in samples if s.t >= first.t + 2 * span / 3)
+    later = [s for s in samples if s.t >= third.t]
     applied = applied_end - first.total("qbfd_observations_applied_total")
     figures = {
         "rate": rate,
@@ -549,6 +552,7 @@ def sustain(ctx: Context, rate: float, seconds: float, config: Path) -> dict[str
         "keep_up_last_third": (applied_by(last) - applied_by(two_thirds)) / max(1, last.puts - two_thirds.puts),
         "backlog_end_s": backlog(last) / rate,
         "backlog_growth_s": (backlog(last) - backlog(third)) / rate,
+        "backlog_slope": _slope([s.t for s in later], [backlog(s) / rate for s in later]),
         "drain_s": drain,
         "cpu_cores": (last.cpu - first.cpu) / span,
         "rss_mib": last.rss_mib,
@@ -562,11 +566,21 @@ def sustain(ctx: Context, rate: float, seconds: float, config: Path) -> dict[str
         why.append("lost")
     if applied < put:
         why.append("not applied")
-    if figures["backlog_end_s"] > BACKLOG_S or figures["backlog_growth_s"] > BACKLOG_GROWTH_S:
+    if figures["backlog_end_s"] > BACKLOG_S or figures["backlog_slope"] > FALLING_BEHIND:
         why.append("backlog")
     figures["passed"] = not why
     figures["why"] = why
     return figures
+
+
+def _slope(x: list[float], y: list[float]) -> float:
+    """The least-squares slope of y over x (0 for fewer than two points)."""
+    n = len(x)
+    if n < 2:
+        return 0.0
+    mx, my = sum(x) / n, sum(y) / n
+    spread = sum((a - mx) ** 2 for a in x)
+    return sum((a - mx) * (b - my) for a, b in zip(x, y)) / spread if spread else 0.0
 
 
 @contextmanager
@@ -813,7 +827,8 @@ def _phases(ctx: Context, args: argparse.Namespace, log: Callable[[str], None]) 
         log(f"  {rate:>9,.0f}/s for {args.seconds:g} s: {_verdict(figures)}")
         if figures["passed"]:
             break
-        rate = _nice(rate * STEP_DOWN)
+        # what it applied meanwhile says where it keeps up, when that is lower than a step down
+        rate = _nice(min(rate * STEP_DOWN, 0.95 * figures["applied_per_s"]))
     confirmed = next((f for f in confirmations if f["passed"]), None)
     sustained = confirmed["rate"] if confirmed else None
 
