@@ -1,4 +1,4 @@
-"""Every diagnoser a test starts keeps its state file in a directory of its own.
+"""Every diagnoser a test starts keeps its state file in a directory of its own; and how the suite runs in two workers.
 
 The diagnoser saves what it learned under ``$XDG_STATE_HOME/qbfd`` by
 default and restores it at start, so a diagnoser of one test would start
@@ -7,6 +7,13 @@ up. Each test module, and each test, gets its own ``XDG_STATE_HOME``: a
 module-scoped fixture (started before the test's) sees the module's, a test
 its own; a test that wants two diagnosers to share a state passes
 ``--state-dir``.
+
+``make test`` runs the suite in two pytest-xdist workers: most of its time
+is spent waiting on live processes (warm-ups, outages, quiet periods), not
+computing. Each file runs whole in one worker, so that its module fixtures
+(a recording, a built wheel) are made once; the files that load the machine
+(:data:`HEAVY`: soaks, floods, benchmarks, the workload suite) run one after
+the other in the same worker, never beside each other.
 """
 
 from __future__ import annotations
@@ -14,6 +21,28 @@ from __future__ import annotations
 from typing import Iterator
 
 import pytest
+
+#: Files that keep a core or more busy for long: one at a time, in one worker.
+HEAVY = frozenset({
+    "tests/reliability/test_soak.py",
+    "tests/reliability/test_floods.py",
+    "tests/reliability/test_forgery.py",
+    "tests/test_bench_agent.py",
+    "tests/test_bench_decode.py",
+    "tests/test_bench_detection.py",
+    "tests/test_bench_filter.py",
+    "tests/test_bench_pipeline.py",
+    "tests/test_bench_shards.py",
+    "tests/test_packaging.py",
+    "tests/test_workloads.py",
+})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Groups for ``--dist loadgroup``: the heavy files together, every other file on its own."""
+    for item in items:
+        path = item.nodeid.split("::", 1)[0]
+        item.add_marker(pytest.mark.xdist_group("heavy" if path in HEAVY else path))
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -11,6 +11,7 @@ import sys
 import pytest
 
 from qbfd.common.errors import ConfigError
+from qbfd.common.evidence import SPIN_CPU
 from qbfd.sim.workloads import PROGRAMS
 from qbfd.sim.workloads.base import FAILURES, HEALTHY_PHASES
 from qbfd.sim.workloads.evaluate import METHODS
@@ -75,7 +76,9 @@ def test_short_suite_records_real_failures_and_evaluates_every_method(tmp_path):
         assert all({"memory", "threads"} <= set(o) for o in running)
         assert sum({"cpu", "console_rate"} <= set(o) for o in running) >= 0.95 * len(running)
         loop_cpu = [d["obs"]["cpu"] for d in lines if d["phase"] == "endless_loop" and "cpu" in d["obs"]]
-        assert max(loop_cpu) > 50.0  # the runaway really ran
+        # the runaway really ran: busier than what the model reads as spinning (it shares the
+        # machine with the suite's other worker, so a whole core is not to be counted on)
+        assert max(loop_cpu) > SPIN_CPU
     # the evaluation through the command, from the recorded traces
     out = tmp_path / "eval"
     proc = subprocess.run(
