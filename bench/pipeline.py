@@ -55,9 +55,10 @@ slowly, until it tracks them all. In this order:
                components: every name put once at ``--memory-rate``, RSS
                once every component is tracked and has published its first
                estimate; RSS per component = (RSS with N - RSS idle) / N. Its
-               ``republish_every`` is 600 s (see :data:`HEARTBEAT_S`);
-               ``max_components`` (default 100,000) is raised only for a size
-               above it.
+               ``republish_every`` is 600 s (see :data:`HEARTBEAT_S`) and
+               ``forget_after`` 0 (a name put once is not forgotten 600 s
+               later, before the last are created); ``max_components``
+               (default 100,000) is raised only for a size above it.
 
 CPU is utime + stime of the process (``/proc/PID/stat``: every thread,
 zenoh's included) over the window, RSS ``VmRSS``. The figures go into the
@@ -769,7 +770,9 @@ def memory(ctx: Context, sizes: list[int], rate: float) -> dict[str, Any]:
     from qbfd.diagnoser.config import ServiceSettings
 
     limit = ServiceSettings.model_fields["max_components"].default
-    settings = {"republish_every": HEARTBEAT_S}
+    # every name is put once: nothing must be forgotten for want of evidence (forget_after, 600 s) while the
+    # last of 100,000 are created
+    settings: dict[str, float] = {"republish_every": HEARTBEAT_S, "forget_after": 0.0}
     if max(sizes) > limit:
         settings["max_components"] = max(sizes)
     rows = []
@@ -785,16 +788,24 @@ def memory(ctx: Context, sizes: list[int], rate: float) -> dict[str, Any]:
             ctx.load.rate(rate, each_name_once=True)
             # the first estimate of a component is published at its first observation, so every component
             # tracked has published once the count is reached and the queue is empty
-            wait_until(lambda: d.metric("qbfd_components") >= n and d.metric("qbfd_queue_depth") == 0
-                       and d.metric("qbfd_estimates_published_total") >= n,
-                       60 + max(3 * n / rate, n / 100), f"{n:,} components", interval=0.5)
+            try:
+                wait_until(lambda: d.metric("qbfd_components") >= n and d.metric("qbfd_queue_depth") == 0
+                           and d.metric("qbfd_estimates_published_total") >= n,
+                           60 + max(3 * n / rate, n / 100), f"{n:,} components", interval=0.5)
+                complete = True
+            except WorkloadError:
+                complete = False  # recorded as far as it got: the figures of the sizes before stay
             took = time.monotonic() - start
             rss = memory_mib(d.proc.pid)[0]
-            rows.append({"components": n, "rss_mib": rss, "rss_kib_per_component": 1024 * (rss - idle) / n,
-                         "observations_per_component": d.metric("qbfd_observations_applied_total") / n,
+            tracked = int(d.metric("qbfd_components"))
+            rows.append({"components": n, "tracked": tracked, "complete": complete, "rss_mib": rss,
+                         "rss_kib_per_component": 1024 * (rss - idle) / max(1, tracked),
+                         "observations_per_component": d.metric("qbfd_observations_applied_total") / max(1, tracked),
                          "seconds_to_all": took, "cpu_cores": (cpu_seconds(d.proc.pid) - cpu) / took})
-    return {"rate": rate, "idle_rss_mib": idle, "max_components": settings.get("max_components", limit),
-            "republish_every_s": HEARTBEAT_S, "sizes": rows}
+            if not complete:
+                break
+    return {"rate": rate, "idle_rss_mib": idle, "settings": settings,
+            "max_components": settings.get("max_components", limit), "sizes": rows}
 
 
 # ------------------------------------------------------------------ the run
@@ -897,8 +908,9 @@ def report(data: dict[str, Any], path: Path) -> None:
                  ["  CPU (cores) / RSS (MiB)", f"{half['cpu_cores']:.2f} / {half['rss_mib']:.0f}"]]
     rows.append(["idle diagnoser RSS (MiB)", mem["idle_rss_mib"]])
     for row in mem["sizes"]:
+        short = "" if row["complete"] else f" (only {row['tracked']:,} tracked by the deadline)"
         rows.append([f"{row['components']:,} components: RSS (MiB) / per component (KiB)",
-                     f"{row['rss_mib']:.0f} / {row['rss_kib_per_component']:.1f}"])
+                     f"{row['rss_mib']:.0f} / {row['rss_kib_per_component']:.1f}{short}"])
     print(f"the pipeline on {data['cpus']} CPUs: {data['generators']} generator processes, "
           f"{data['components']:,} components, trials of {data['probe_seconds']:g} s then {data['seconds']:g} s")
     print(table(rows))
