@@ -54,7 +54,9 @@ slowly, until it tracks them all. In this order:
 ``memory``     one diagnoser, idle, then with each of ``--memory-sizes``
                components: every name put once at ``--memory-rate``, RSS
                once every component is tracked and has published its first
-               estimate; RSS per component = (RSS with N - RSS idle) / N. Its
+               estimate (or, should zenoh drop a few on the way, once every
+               observation that arrived is handled); RSS per component =
+               (RSS with N - RSS idle) / N tracked. Its
                ``republish_every`` is 600 s (see :data:`HEARTBEAT_S`) and
                ``forget_after`` 0 (a name put once is not forgotten 600 s
                later, before the last are created); ``max_components``
@@ -126,6 +128,8 @@ PROBE_SECONDS = 10.0
 #: 10,000 publications/s, more than one process handles here (at 58,000 it took the whole core and creation
 #: of the others stopped), so that they would never all be tracked
 HEARTBEAT_S = 600.0
+#: a memory run's sweep is over when nothing has arrived for this long (s)
+SETTLE_S = 5.0
 
 
 # ------------------------------------------------------------------ the processes of the load
@@ -780,32 +784,54 @@ def memory(ctx: Context, sizes: list[int], rate: float) -> dict[str, Any]:
         # idle once its loop has run for a second: its lag probe has fired four times
         wait_until(lambda: d.metric("qbfd_event_loop_lag_seconds_count") >= 4, 30, "the idle diagnoser's loop")
         idle = memory_mib(d.proc.pid)[0]
+        before = ctx.load.puts()
         for n in sizes:
             ctx.load.resize(n)
             start, cpu = time.monotonic(), cpu_seconds(d.proc.pid)
             # once over every name, then nothing: the names not tracked yet wait behind any observation of a
             # known one, so a second round before the first is done would only hold their creation back
-            ctx.load.rate(rate, each_name_once=True)
-            # the first estimate of a component is published at its first observation, so every component
-            # tracked has published once the count is reached and the queue is empty
+            swept = ctx.load.rate(rate, each_name_once=True) + n
             try:
-                wait_until(lambda: d.metric("qbfd_components") >= n and d.metric("qbfd_queue_depth") == 0
-                           and d.metric("qbfd_estimates_published_total") >= n,
-                           60 + max(3 * n / rate, n / 100), f"{n:,} components", interval=0.5)
-                complete = True
+                wait_until(_settled(d, ctx.load, swept, n), 60 + max(3 * n / rate, n / 100), f"{n:,} components",
+                           interval=0.5)
+                settled = True
             except WorkloadError:
-                complete = False  # recorded as far as it got: the figures of the sizes before stay
+                settled = False  # recorded as far as it got: the figures of the sizes before stay
             took = time.monotonic() - start
             rss = memory_mib(d.proc.pid)[0]
             tracked = int(d.metric("qbfd_components"))
-            rows.append({"components": n, "tracked": tracked, "complete": complete, "rss_mib": rss,
+            rows.append({"components": n, "tracked": tracked, "complete": tracked >= n, "rss_mib": rss,
                          "rss_kib_per_component": 1024 * (rss - idle) / max(1, tracked),
                          "observations_per_component": d.metric("qbfd_observations_applied_total") / max(1, tracked),
+                         "lost": ctx.load.puts() - before - d.metric("qbfd_observations_received_total"),
                          "seconds_to_all": took, "cpu_cores": (cpu_seconds(d.proc.pid) - cpu) / took})
-            if not complete:
+            if not settled:
                 break
     return {"rate": rate, "idle_rss_mib": idle, "settings": settings,
             "max_components": settings.get("max_components", limit), "sizes": rows}
+
+
+def _settled(d: Diagnoser, load: LoadGenerator, swept: int, names: int) -> Callable[[], bool]:
+    """Whether the diagnoser tracks ``names`` components, or has handled all that reached it of a finished sweep.
+
+    The first estimate of a component is published at its first observation, so every component tracked
+    has published once its queue is empty. An observation zenoh dropped on the way (DROP: a few in 100,000
+    while the loop is busy) leaves its name untracked: once nothing has arrived for SETTLE_S s after the
+    sweep, what is tracked is measured.
+    """
+    last = [-1.0, time.monotonic()]  # observations received, and since when
+
+    def check() -> bool:
+        if d.metric("qbfd_queue_depth") or load.puts() < swept:
+            return False
+        if d.metric("qbfd_components") >= names:
+            return True
+        received = d.metric("qbfd_observations_received_total")
+        if received != last[0]:
+            last[:] = [received, time.monotonic()]
+        return time.monotonic() - last[1] >= SETTLE_S
+
+    return check
 
 
 # ------------------------------------------------------------------ the run
@@ -908,7 +934,7 @@ def report(data: dict[str, Any], path: Path) -> None:
                  ["  CPU (cores) / RSS (MiB)", f"{half['cpu_cores']:.2f} / {half['rss_mib']:.0f}"]]
     rows.append(["idle diagnoser RSS (MiB)", mem["idle_rss_mib"]])
     for row in mem["sizes"]:
-        short = "" if row["complete"] else f" (only {row['tracked']:,} tracked by the deadline)"
+        short = "" if row["complete"] else f" ({row['tracked']:,} tracked: {row['lost']:,.0f} lost on the way)"
         rows.append([f"{row['components']:,} components: RSS (MiB) / per component (KiB)",
                      f"{row['rss_mib']:.0f} / {row['rss_kib_per_component']:.1f}{short}"])
     print(f"the pipeline on {data['cpus']} CPUs: {data['generators']} generator processes, "

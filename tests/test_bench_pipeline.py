@@ -50,10 +50,11 @@ def test_quick_pipeline_bench_records_the_sustained_rate_the_ceilings_latency_an
     assert memory["idle_rss_mib"] > 0
     assert [row["components"] for row in memory["sizes"]] == [500, 2000]
     for row in memory["sizes"]:
-        assert row["complete"] and row["tracked"] == row["components"]
+        # an observation zenoh dropped on the way leaves its name untracked: RSS is per component tracked
+        assert 0 < row["tracked"] <= row["components"] and row["complete"] == (row["tracked"] == row["components"])
         assert row["rss_mib"] > memory["idle_rss_mib"]
         assert row["rss_kib_per_component"] == pytest.approx(
-            1024 * (row["rss_mib"] - memory["idle_rss_mib"]) / row["components"])
+            1024 * (row["rss_mib"] - memory["idle_rss_mib"]) / row["tracked"])
         assert row["observations_per_component"] >= 1
     assert "the pipeline on" in capsys.readouterr().out
 
