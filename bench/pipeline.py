@@ -24,9 +24,8 @@ slowly, until it tracks them all. In this order:
                trial of ``min(10, --seconds)`` s with a diagnoser of its own;
                then the best for ``--seconds`` (if it fails, 15 % less or
                95 % of what it applied, whichever is lower, and so on while
-               ``--budget`` s last, three times at least). A
-               trial passes when the
-               diagnoser's own metrics show zero sequence gaps
+               ``--budget`` s last, three times at least). A trial passes
+               when the diagnoser's own metrics show zero sequence gaps
                (``qbfd_observation_seq_gaps_total``) and zero drops
                (``qbfd_queue_dropped_total``), every observation put was
                applied (``qbfd_observations_applied_total``, within 30 s of
