@@ -43,6 +43,7 @@ bench: $(BENCH_STAMP)
 	$(PY) -m qbfd.bench.recombination
 	$(PY) -m qbfd.bench.receive
 	$(PY) -m qbfd.bench.shards
+	$(PY) -m qbfd.bench.pipeline
 	$(PY) -m qbfd.agent.bench
 	$(PY) -m qbfd.bench.agent
 	$(PY) -m qbfd.bench.detection
