@@ -22,8 +22,12 @@ from typing import Iterator
 
 import pytest
 
-#: Files that keep a core or more busy for long: one at a time, in one worker.
+#: Files that keep a core or more busy for long, and those that need a core to themselves (a
+#: spinning process measured, a publication counted within a fast period, this process's own
+#: descriptors counted): one at a time, in one worker.
 HEAVY = frozenset({
+    "tests/test_agent_fast_check.py",
+    "tests/test_agent_sampling.py",
     "tests/reliability/test_soak.py",
     "tests/reliability/test_floods.py",
     "tests/reliability/test_forgery.py",
