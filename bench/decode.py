@@ -48,7 +48,6 @@ into the ``decode`` section of ``bench/results.json``
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import random
 import statistics
@@ -75,6 +74,7 @@ from qbfd.common.schema import (
 )
 # the fast decoder's own parts, to tell what its name check and building the Observation cost
 from qbfd.common.schema import _WIRE_OBSERVATION, _names_valid, _WireObservation
+from qbfd.sim import poison
 from qbfd.sim.fleet import FAILURES, readings
 
 VALID = ("agent", "fleet")
@@ -186,51 +186,10 @@ def fleet_payloads(n: int, rng: random.Random) -> list[bytes]:
     return out
 
 
-#: tests/reliability/test_floods.py's healthy readings
-_FLOOD_HEALTHY = {"cpu": 3.0, "memory": 3.0e7, "threads": 4.0, "ctx_voluntary_rate": 50.0,
-                  "ctx_involuntary_rate": 2.0, "threads_running": 0.0}
-
-
-#: a field left off the wire altogether
-_ABSENT = object()
-
-
 def poison_payloads(n: int, rng: random.Random) -> dict[str, list[bytes]]:
-    """``n`` payloads of each reason, drawn from the kinds of test_floods.py's poison_samples."""
-
-    def obs(**changes: Any) -> bytes:
-        metrics = {k: v * rng.uniform(0.9, 1.1) for k, v in _FLOOD_HEALTHY.items()}
-        fields = dict(v=1, robot="r1", component="poisoned", seq=10**6, t=1.7e9, interval=0.1, alive=True,
-                      metrics=metrics)
-        fields.update(changes)
-        return msgpack.packb({k: v for k, v in fields.items() if v is not _ABSENT})
-
-    def not_msgpack() -> bytes:  # as test_floods.py's _not_msgpack: msgpack itself is the oracle
-        while True:
-            data = rng.randbytes(rng.randint(1, 200))
-            try:
-                msgpack.unpackb(data, raw=False, strict_map_key=True)
-            except Exception:
-                return data
-
-    kinds: dict[str, list[Callable[[], bytes]]] = {
-        "not_msgpack": [not_msgpack],
-        "bad_field": [
-            lambda: obs(seq=str(rng.randint(0, 99))),
-            lambda: obs(metrics=[1.0, 2.0]),
-            lambda: obs(alive=1),
-            lambda: obs(metrics={"cpu": rng.choice([math.nan, math.inf, -math.inf])}),
-            lambda: obs(t=math.nan),
-            lambda: obs(metrics={"memory": 1e300}),
-            lambda: obs(interval=1e300),
-            lambda: obs(seq=1e30),
-            lambda: obs(robot=".."),
-        ],
-        "bad_version": [lambda: obs(v=rng.choice([0, 2, "1", True, 1.0])), lambda: obs(v=_ABSENT)],
-        "too_large": [lambda: obs(message="x" * (65 * 1024))],
-    }
+    """``n`` payloads of each reason decoding refuses, of the flood test's poison (qbfd.sim.poison)."""
+    kinds = poison.payload_kinds(rng, clock=lambda: 1.7e9)
     return {reason: [rng.choice(makers)() for _ in range(n)] for reason, makers in kinds.items()}
-
 
 
 # ----------------------------------------------------------------- measuring

@@ -14,7 +14,6 @@ get an estimate for every valid observation, and the same estimate as
 
 from __future__ import annotations
 
-import math
 import os
 import random
 import signal
@@ -33,6 +32,8 @@ from qbfd.common import keys
 from qbfd.common.errors import DecodeError
 from qbfd.common.schema import Estimate, decode_estimate
 from qbfd.common.transport import free_tcp_port
+from qbfd.sim.poison import HEALTHY
+from qbfd.sim.poison import samples as poison_samples
 from tests.live import client, qbfd_process, router, wait_for
 from tests.reliability.test_forgery import STEADY, metric, serving
 
@@ -41,8 +42,6 @@ pytestmark = pytest.mark.slow
 ROBOT = "r1"
 RATE = 10.0  # valid observations per second and component
 POISON = 10_000
-HEALTHY = {"cpu": 3.0, "memory": 3.0e7, "threads": 4.0, "ctx_voluntary_rate": 50.0, "ctx_involuntary_rate": 2.0,
-           "threads_running": 0.0}
 LOOP = {"cpu": 99.0, "memory": 3.0e7, "threads": 4.0, "ctx_voluntary_rate": 0.0, "ctx_involuntary_rate": 100.0,
         "threads_running": 1.0}
 #: (seconds, what) of the valid stream: warm-up and healthy, an endless loop, healthy, a crash, healthy
@@ -58,47 +57,6 @@ def valid_observation(component: str, seq: int, phase: str, rng: random.Random) 
         metrics = {k: v * rng.uniform(0.9, 1.1) for k, v in base.items()}
     return dict(v=1, robot=ROBOT, component=component, seq=seq, t=time.time(), interval=1.0 / RATE,
                 alive=phase != "crash", metrics=metrics)
-
-
-def _not_msgpack(rng: random.Random) -> bytes:
-    """Random bytes that msgpack itself refuses (the oracle: msgpack.unpackb raises)."""
-    while True:
-        data = rng.randbytes(rng.randint(1, 200))
-        try:
-            msgpack.unpackb(data, raw=False, strict_map_key=True)
-        except Exception:
-            return data
-
-
-def poison_samples(rng: random.Random, n: int) -> list[tuple[str, bytes, str]]:
-    """``n`` poison samples as (key, payload, the reason the diagnoser must count), seeded, in random order."""
-    own = keys.obs_key(ROBOT, "poisoned")
-
-    def obs(**changes) -> dict:
-        return {**valid_observation("poisoned", 10**6, "healthy", rng), **changes}
-
-    kinds = [
-        lambda: (own, _not_msgpack(rng), "not_msgpack"),
-        lambda: (own, msgpack.packb(obs(seq=str(rng.randint(0, 99)))), "bad_field"),
-        lambda: (own, msgpack.packb(obs(metrics=[1.0, 2.0])), "bad_field"),
-        lambda: (own, msgpack.packb(obs(alive=1)), "bad_field"),
-        lambda: (own, msgpack.packb(obs(metrics={"cpu": rng.choice([math.nan, math.inf, -math.inf])})), "bad_field"),
-        lambda: (own, msgpack.packb(obs(t=math.nan)), "bad_field"),
-        lambda: (own, msgpack.packb(obs(metrics={"memory": 1e300})), "bad_field"),
-        lambda: (own, msgpack.packb(obs(interval=1e300)), "bad_field"),
-        lambda: (own, msgpack.packb(obs(seq=1e30)), "bad_field"),
-        lambda: (own, msgpack.packb(obs(robot="..")), "bad_field"),
-        lambda: (own, msgpack.packb(obs(t=1e300)), "future_time"),
-        lambda: (own, msgpack.packb(obs(v=rng.choice([0, 2, "1", True, 1.0]))), "bad_version"),
-        lambda: (own, msgpack.packb({k: v for k, v in obs().items() if k != "v"}), "bad_version"),
-        lambda: (own, msgpack.packb(obs(message="x" * (65 * 1024))), "too_large"),
-        lambda: (f"qbfd/{ROBOT}/*/obs", msgpack.packb(obs()), "bad_key"),
-        lambda: (f"qbfd/{ROBOT}/po$*/obs", msgpack.packb(obs()), "bad_key"),
-        lambda: ("qbfd/*/poisoned/obs", msgpack.packb(obs()), "bad_key"),
-        lambda: (own, msgpack.packb(obs(component="clean")), "key_mismatch"),
-        lambda: (own, msgpack.packb(obs(robot="r2")), "key_mismatch"),
-    ]
-    return [rng.choice(kinds)() for _ in range(n)]
 
 
 @dataclass
