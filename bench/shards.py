@@ -37,6 +37,7 @@ import time
 from contextlib import ExitStack
 from pathlib import Path
 
+from qbfd.bench.agent import cpu_seconds
 from qbfd.bench.results import RESULTS, record, table
 from qbfd.common.metrics import read_metric
 from qbfd.common.transport import free_tcp_port
@@ -89,12 +90,6 @@ session.close()
 """
 
 
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process and its threads, from /proc (clock ticks)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _run(endpoint: str, config: Path, shards: list[list[str]], args: argparse.Namespace) -> dict[str, float]:
     """One set-up under the offered load: observations applied per second, puts per second, CPU per process."""
     addresses = [f"127.0.0.1:{free_tcp_port()}" for _ in shards]
@@ -136,7 +131,7 @@ def _run(endpoint: str, config: Path, shards: list[list[str]], args: argparse.Na
             puts = float(generator.stdout.readline())
             applied = sum(read_metric(a, "qbfd_observations_applied_total") for a in addresses)
             dropped = sum(read_metric(a, "qbfd_queue_dropped_total") for a in addresses)
-            return time.monotonic(), puts, applied, dropped, [_cpu_seconds(p.pid) for p in procs]
+            return time.monotonic(), puts, applied, dropped, [cpu_seconds(p.pid) for p in procs]
 
         t0, puts0, applied0, dropped0, cpu0 = sample()
         time.sleep(args.seconds)  # the measurement window
