@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadgroup
+	$(PY) -m pytest -q
 
 # router, two simulated robots with a failure schedule, agents, diagnoser and
 # the live view on loopback; prints live correctness and detection latency
