@@ -229,9 +229,20 @@ def test_denied_io_leaves_the_byte_rates_out(fake: FakeProc, monkeypatch: pytest
     assert set(metrics) == {"cpu", "memory", "memory_private", "threads", "page_fault_rate"}
 
 
-def open_descriptors() -> int:
-    """How many descriptors this process has open now."""
-    return len(os.listdir("/proc/self/fd"))
+def open_descriptors(under: Path) -> int:
+    """How many descriptors this process has open now on files under ``under``.
+
+    Only those: the rest of the process (a zenoh session of an earlier test
+    closing, a neighbour's subprocess pipes) opens and closes its own.
+    """
+    count = 0
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:  # closed between the listing and the look
+            continue
+        count += target.startswith(f"{under}/")
+    return count
 
 
 def test_failed_opens_of_a_process_leak_no_descriptor(fake: FakeProc, monkeypatch: pytest.MonkeyPatch):
@@ -239,11 +250,11 @@ def test_failed_opens_of_a_process_leak_no_descriptor(fake: FakeProc, monkeypatc
     fake.write(70)
     (fake.root / "70" / "statm").unlink()  # exited between the opens of stat and statm
     procfs = Procfs(str(fake.root))
-    before = open_descriptors()
+    before = open_descriptors(fake.root)
     for _ in range(100):
         with pytest.raises(ProcessGone):
             ProcessFiles(procfs, 70)
-    assert open_descriptors() == before
+    assert open_descriptors(fake.root) == before
 
     fake.write(71)
     deny_opens(monkeypatch, "/71/statm")
@@ -251,7 +262,7 @@ def test_failed_opens_of_a_process_leak_no_descriptor(fake: FakeProc, monkeypatc
     for n in range(100):
         with pytest.raises(Unreadable, match="pid 71 cannot be read"):
             watch.sample(now=float(n))
-    assert open_descriptors() == before
+    assert open_descriptors(fake.root) == before
 
 
 class Published:
