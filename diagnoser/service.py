@@ -33,6 +33,7 @@ them publish (``--fleet``, ``--fleet-only``).
 from __future__ import annotations
 
 import asyncio
+import faulthandler
 import logging
 import os
 import signal
@@ -71,6 +72,8 @@ log = logging.getLogger("qbfd.diagnoser")
 
 #: A stop request ends the process within this long, under any load (see _ShutdownDeadline).
 SHUTDOWN_SECONDS = 1.0
+#: ... and if the interpreter cannot even run the timer that ends it, this long after that (exit status 1).
+SHUTDOWN_BACKSTOP = 0.5
 #: Observations of new components taken per pass of the intake, once the known ones are done.
 NEWCOMERS_PER_PASS = 100
 #: Robot and fleet states follow a change of level at once, but never more than twice their cost, nor
@@ -856,6 +859,11 @@ class _ShutdownDeadline:
     The first SIGINT/SIGTERM asks the service to stop, and starts a timer
     that ends the process when stopping takes longer (a tick over very many
     components, or closing the session, may); a second signal ends it at once.
+    The timer is a Python thread and needs the interpreter's lock, which a
+    long deallocation (the engine of many thousand components being freed)
+    or the interpreter's own finalisation does not give up: faulthandler's
+    watchdog, a C thread that needs no lock, ends the process
+    :data:`SHUTDOWN_BACKSTOP` later, printing where every thread was.
     """
 
     def __init__(self, stop: Callable[[], None]) -> None:
@@ -870,6 +878,10 @@ class _ShutdownDeadline:
         self._timer = threading.Timer(SHUTDOWN_SECONDS, self._exit, args=(late,))
         self._timer.daemon = True
         self._timer.start()
+        try:
+            faulthandler.dump_traceback_later(SHUTDOWN_SECONDS + SHUTDOWN_BACKSTOP, exit=True)
+        except (ValueError, RuntimeError, AttributeError):  # no stderr to write to (a detached process)
+            pass
         try:
             self._stop()
         except RuntimeError:  # the loop has already closed: the process is on its way out

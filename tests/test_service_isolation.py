@@ -7,7 +7,10 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -289,6 +292,9 @@ def test_a_stop_request_ends_the_process_after_the_deadline_and_a_second_one_at_
     exits: list[int] = []
     monkeypatch.setattr(service_module.os, "_exit", lambda code: exits.append(code))
     monkeypatch.setattr(service_module, "SHUTDOWN_SECONDS", 0.05)
+    backstops: list[float] = []  # faulthandler's would end this process: recorded instead (see the next test)
+    monkeypatch.setattr(service_module.faulthandler, "dump_traceback_later",
+                        lambda timeout, exit=False: backstops.append(timeout) if exit else None)
     stops: list[bool] = []
     deadline = service_module._ShutdownDeadline(lambda: stops.append(True))
     caplog.set_level(logging.WARNING, logger="qbfd.diagnoser")
@@ -300,6 +306,37 @@ def test_a_stop_request_ends_the_process_after_the_deadline_and_a_second_one_at_
     assert exits == [0] and "still stopping 0.05 s after the stop request" in caplog.text
     deadline.request(signal.SIGINT)
     assert exits == [0, 0] and "a second SIGINT while stopping: exiting now" in caplog.text and stops == [True]
+    assert backstops == [0.05 + service_module.SHUTDOWN_BACKSTOP]
+
+
+#: A stop requested, then the interpreter's lock held in one C call (as a long deallocation or the
+#: interpreter's finalisation holds it): the deadline's Python timer cannot run.
+HELD = """
+import sys, time
+from qbfd.diagnoser import service
+deadline = service._ShutdownDeadline(lambda: None)
+deadline.request(15)
+print("requested", flush=True)
+sum(range(10 ** 12))  # minutes of C, never giving the lock up
+"""
+
+
+def test_a_stop_request_ends_the_process_even_while_the_interpreter_lock_is_held():
+    """faulthandler's watchdog (a C thread) ends a process whose Python timer cannot run, SHUTDOWN_SECONDS +
+    SHUTDOWN_BACKSTOP after the request, with status 1 and where every thread was."""
+    proc = subprocess.Popen([sys.executable, "-c", HELD], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    try:
+        assert proc.stdout.readline().strip() == "requested"
+        started = time.monotonic()
+        out, err = proc.communicate(timeout=30)
+        took = time.monotonic() - started
+    finally:
+        proc.kill()
+    assert proc.returncode == 1, err
+    assert "Timeout" in err and "in <module>" in err  # the dump says where it was stuck
+    # the sum alone would take minutes; room for a loaded machine beyond the 1.5 s
+    assert took < service_module.SHUTDOWN_SECONDS + service_module.SHUTDOWN_BACKSTOP + 3.0
 
 
 def test_observations_of_known_components_go_before_those_of_new_ones():
