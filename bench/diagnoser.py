@@ -13,7 +13,9 @@ observation). Per observation, median over rounds, in µs of CPU:
 ``decode``              common.schema.decode_observation_fast (msgpack + validation)
 ``filter step``         QbfdFilter.step of the compiled generic model (evidence dict)
 ``batched step``        BatchedQbfdFilter.step over all components at once, per component
+``steps together``      dbn.step_filters over bursts of the service's BURST filters (evidence dicts)
 ``decode + engine``     decode, then DiagnosisEngine.observe (plug-in step, estimate built and validated)
+``... in bursts``       the same through DiagnosisEngine.observe_many, BURST observations a call (the service's)
 ``+ encode estimate``   the above and msgpack encoding of the estimate to publish
 """
 
@@ -30,8 +32,9 @@ import numpy as np
 from qbfd.common.model import Baseline, compile_model, load_builtin
 from qbfd.common.schema import Observation, decode_observation_fast, encode
 from qbfd.diagnoser.config import load_config
-from qbfd.diagnoser.dbn import BatchedQbfdFilter, QbfdFilter
+from qbfd.diagnoser.dbn import BatchedQbfdFilter, QbfdFilter, step_filters
 from qbfd.diagnoser.engine import DiagnosisEngine
+from qbfd.diagnoser.service import BURST
 
 NORMAL = {"cpu": 12.0, "memory": 3.0e7, "threads": 4.0, "msg_rate": 10.0, "console_rate": 2.0}
 
@@ -78,8 +81,18 @@ def main(argv: list[str] | None = None) -> int:
     evidence = [{k: NORMAL.get(k, 1.0) for k in names} for _ in range(n)]
 
     results: dict[str, list[float]] = {k: [] for k in
-                                       ("msgpack unpack", "decode", "filter step", "batched step",
-                                        "decode + engine", "+ encode estimate")}
+                                       ("msgpack unpack", "decode", "filter step", "batched step", "steps together",
+                                        "decode + engine", "... in bursts", "+ encode estimate")}
+    ones = [1.0] * BURST
+
+    def together() -> None:
+        for i in range(0, n, BURST):
+            step_filters(filters[i:i + BURST], evidence[i:i + BURST], ones[: min(BURST, n - i)])
+
+    def in_bursts(data: list[bytes], now: float) -> None:
+        for i in range(0, n, BURST):
+            engine.observe_many([decode_observation_fast(p) for p in data[i:i + BURST]], now)
+
     for _ in range(args.rounds):
         data = payloads()
         t[0] += 1.0
@@ -88,7 +101,12 @@ def main(argv: list[str] | None = None) -> int:
         results["decode"].append(_cpu(lambda: [decode_observation_fast(p) for p in data]) / n)
         results["filter step"].append(_cpu(lambda: [f.step(e) for f, e in zip(filters, evidence)]) / n)
         results["batched step"].append(_cpu(lambda: batch.step(batch.bins(values))) / n)
+        results["steps together"].append(_cpu(together) / n)
         results["decode + engine"].append(_cpu(lambda: [engine.observe(decode_observation_fast(p), now) for p in data]) / n)
+        t[0] += 1.0
+        now3 = t[0]
+        data3 = payloads()
+        results["... in bursts"].append(_cpu(lambda: in_bursts(data3, now3)) / n)
         t[0] += 1.0
         now2 = t[0]
         data2 = payloads()

@@ -23,8 +23,9 @@ containing zeros) is discarded for that slice and counted in
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -171,6 +172,34 @@ class TransitionPower:
         return out
 
 
+#: Most distinct transitions whose powers are kept per thread (see :func:`shared_power`).
+SHARED_POWERS = 64
+_powers = threading.local()
+
+
+def shared_power(transition: np.ndarray) -> TransitionPower:
+    """The :class:`TransitionPower` of ``transition``, one per distinct matrix and thread.
+
+    Every component of a model spec has the same transition (it comes from
+    the causes' mtbf and mttr, not from the learned baseline), so the
+    diagonalisation is done once, not at every compile of every component,
+    and the batched step (:func:`step_filters`) finds the rows it can
+    advance together by it. Per thread, because ``apply`` keeps a scratch
+    array.
+    """
+    cache: dict[bytes, TransitionPower] | None = getattr(_powers, "cache", None)
+    if cache is None:
+        cache = _powers.cache = {}
+    t = np.ascontiguousarray(transition, dtype=float)
+    key = t.tobytes() + bytes(str(t.shape), "ascii")
+    power = cache.get(key)
+    if power is None:
+        if len(cache) >= SHARED_POWERS:
+            del cache[next(iter(cache))]  # the oldest: models change seldom
+        power = cache[key] = TransitionPower(t)
+    return power
+
+
 class QbfdFilter:
     """Exact forward filter of one component.
 
@@ -204,10 +233,14 @@ class QbfdFilter:
         if slices == 1.0 and not self._carry:
             self.belief = self.belief @ self._transition
         else:
-            if self._power is None:
-                self._power = TransitionPower(self._transition)
-            self.belief, self._carry = self._power.advance(self.belief, slices, self._carry)
+            self.belief, self._carry = self.power.advance(self.belief, slices, self._carry)
         self.steps += 1
+
+    @property
+    def power(self) -> TransitionPower:
+        if self._power is None:
+            self._power = shared_power(self._transition)
+        return self._power
 
     def update(self, evidence: Mapping[str, float]) -> None:
         """Condition on the present observations (absent ones carry no factor).
@@ -242,6 +275,94 @@ class QbfdFilter:
         self.belief = self.model.prior.astype(float).copy()
         self.steps = 0
         self.rejected_updates = 0
+
+
+def step_filters(
+    filters: Sequence[QbfdFilter], evidence: Sequence[Mapping[str, float] | None], slices: Sequence[float]
+) -> list[Decision]:
+    """:meth:`QbfdFilter.step` of many filters, each with its own evidence and elapsed slices, at once.
+
+    The live service's burst of observations: components of different
+    learned baselines (their own bins and CPTs), mostly of the same
+    transition. Rows sharing a transition are predicted with one call of
+    :meth:`TransitionPower.apply` (per-row elapsed time); each row's CPT
+    columns are looked up as in :meth:`QbfdFilter.update` and multiplied
+    with one ``np.multiply.reduceat``; normalising and deciding are
+    vectorised. The result equals stepping each filter on its own to
+    round-off. A filter without fractional powers (a hand-written
+    transition), or with whole slices still carried, is stepped on its own.
+    """
+    decisions: list[Decision | None] = [None] * len(filters)
+    # all or none: should a row raise (a value that is not a number), every filter is put back as it was,
+    # so that the caller may step each on its own without stepping any twice (a step replaces the
+    # belief array, it never writes into it)
+    saved = [(f.belief, f.steps, f.rejected_updates, f._carry) for f in filters]
+    try:
+        groups: dict[int, list[int]] = {}
+        for i, f in enumerate(filters):
+            power = f.power
+            if power.fractional and not f._carry:
+                groups.setdefault(id(power), []).append(i)
+            else:
+                decisions[i] = f.step(evidence[i], slices[i])
+        for rows in groups.values():
+            if len(rows) == 1:
+                i = rows[0]
+                decisions[i] = filters[i].step(evidence[i], slices[i])
+                continue
+            _step_together([filters[i] for i in rows], [evidence[i] for i in rows], [slices[i] for i in rows],
+                           decisions, rows)
+    except BaseException:
+        for f, (belief, steps, rejected, carry) in zip(filters, saved):
+            f.belief, f.steps, f.rejected_updates, f._carry = belief, steps, rejected, carry
+        raise
+    return decisions  # type: ignore[return-value]
+
+
+def _step_together(filters: list[QbfdFilter], evidence: list[Mapping[str, float] | None], slices: list[float],
+                   decisions: list[Decision | None], rows: list[int]) -> None:
+    """Rows of one transition (see :func:`step_filters`); their decisions into ``decisions[rows]``."""
+    power = filters[0].power
+    s = filters[0].belief.shape[0]
+    m = len(filters)
+    predicted = power.apply(np.array([f.belief for f in filters]), np.array(slices, dtype=float), normalise=False)
+    # every row starts with a factor of ones, so that a row without evidence has a segment too
+    ones = np.ones(s)
+    columns: list[np.ndarray] = []
+    starts = np.empty(m, dtype=np.intp)
+    for r, (f, ev) in enumerate(zip(filters, evidence)):
+        starts[r] = len(columns)
+        columns.append(ones)
+        if ev:
+            model = f.model
+            index, observations = model._index, model.observations
+            for name, value in ev.items():
+                i = index.get(name)
+                if i is not None and value is not None:
+                    columns.append(observations[i].likelihood(value))
+    posterior = predicted * np.multiply.reduceat(np.array(columns), starts, axis=0)
+    total = posterior.sum(axis=1)
+    if total.min() <= IMPOSSIBLE_EVIDENCE:  # only with zeros in hand-written CPTs: that update is discarded
+        impossible = np.flatnonzero(total <= IMPOSSIBLE_EVIDENCE)
+        posterior[impossible] = predicted[impossible]
+        total[impossible] = predicted[impossible].sum(axis=1)
+        for r in impossible:
+            filters[r].rejected_updates += 1
+    posterior /= total[:, None]
+    p_failure = np.clip(1.0 - posterior[:, 0], 0.0, 1.0).tolist()
+    diagnosis = posterior.argmax(axis=1).tolist()
+    for r, (f, values) in enumerate(zip(filters, posterior.tolist())):
+        # a row of its own, not a view: a view would keep the whole batch alive
+        f.belief = np.array(values)
+        f.steps += 1
+        states = f.model.states
+        pf = p_failure[r]
+        decisions[rows[r]] = Decision(
+            posterior=dict(zip(states, values)),
+            p_failure=pf,
+            detection="failure" if pf >= 0.5 else "ok",
+            diagnosis=states[diagnosis[r]],
+        )
 
 
 #: Largest joint likelihood table of a batched filter, in bytes (see BatchedQbfdFilter).
@@ -310,7 +431,7 @@ class BatchedQbfdFilter:
             # C order: the transposed CPTs would leave each row's S values strided
             self._lookups.append((np.ascontiguousarray(table), strides, int(strides.sum())))
         self._transition = model.transition.astype(float)
-        self._power = TransitionPower(self._transition)
+        self._power = shared_power(self._transition)
         self._ones = np.ones(s)
         self._work = np.empty(0)  # the posterior of step, grown to the largest batch seen
 

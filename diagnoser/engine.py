@@ -28,7 +28,7 @@ import threading
 import zlib
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Callable, Iterable, Sequence
 
 from qbfd.common.evidence import EvidenceDeriver
 from qbfd.common.logs import worth_logging
@@ -162,6 +162,16 @@ class Component:
     awaiting_evidence: bool = False
 
 
+class _Due:
+    """An observation taken in up to its component's plug-in step (see DiagnosisEngine.observe_many)."""
+
+    __slots__ = ("comp", "used", "evidence", "alive", "seq")
+
+    def __init__(self, comp: Component, used: dict[str, float], evidence: dict[str, float], alive: bool,
+                 seq: int) -> None:
+        self.comp, self.used, self.evidence, self.alive, self.seq = comp, used, evidence, alive, seq
+
+
 class DiagnosisEngine:
     """All components of all robots, stepped as evidence arrives."""
 
@@ -189,12 +199,8 @@ class DiagnosisEngine:
         self._totals_lock = threading.Lock()
 
     # ----------------------------------------------------------- evidence
-    def observe(self, obs: Observation, now: float) -> Estimate | None:
-        """Take one observation into account; returns the component's new estimate.
-
-        None when the observation is not used: out of order, or a new
-        component beyond ``max_components``.
-        """
+    def _prepare(self, obs: Observation, now: float) -> Estimate | None | _Due:
+        """:meth:`observe` up to the plug-in's step: the estimate or None when it ends there, else what to step."""
         ahead = obs.t - (now + self.wall_offset)
         if ahead > self.settings.max_clock_ahead:
             # before the component is looked up: such a stamp creates nothing
@@ -234,15 +240,108 @@ class DiagnosisEngine:
             comp.warm.add(evidence, obs.alive, now)
             if not (comp.warm.done(now) and self._start(comp, now)):
                 return self._publish(comp, self._warmup_estimate(comp, now, obs))
-        assert comp.plugin is not None
+        return _Due(comp, self._used(comp, evidence), evidence, obs.alive, obs.seq)
+
+    def observe(self, obs: Observation, now: float) -> Estimate | None:
+        """Take one observation into account; returns the component's new estimate.
+
+        None when the observation is not used: out of order, or a new
+        component beyond ``max_components``.
+        """
+        due = self._prepare(obs, now)
+        if not isinstance(due, _Due):
+            return due
+        return self._finish(due, self._step(due.comp, due.used, now, due.seq), now)
+
+    def observe_many(
+        self, observations: Sequence[Observation], now: float,
+        on_error: Callable[[Observation, Exception], None] | None = None,
+    ) -> list[Estimate | None]:
+        """:meth:`observe` of a burst, in order, with the plug-ins stepped together.
+
+        The components due a step are stepped with one call of their
+        plug-in's ``step_many`` per plug-in class (the QBFD filter's batched
+        form), then each goes on as in :meth:`observe`. A component seen a
+        second time in the burst first has the steps gathered so far taken,
+        so its observations apply in order. An observation whose handling
+        raises is None in the result and given to ``on_error`` (raised when
+        None); the others are not affected.
+        """
+        out: list[Estimate | None] = [None] * len(observations)
+        pending: list[tuple[int, _Due]] = []
+        seen: set[tuple[str, str]] = set()
+
+        def failed(i: int, exc: Exception) -> None:
+            if on_error is None:
+                raise exc
+            out[i] = None
+            on_error(observations[i], exc)
+
+        for i, obs in enumerate(observations):
+            key = (obs.robot, obs.component)
+            if key in seen:
+                self._step_pending(pending, out, now, failed)
+                pending, seen = [], set()
+            seen.add(key)
+            try:
+                due = self._prepare(obs, now)
+            except Exception as exc:
+                failed(i, exc)
+                continue
+            if isinstance(due, _Due):
+                pending.append((i, due))
+            else:
+                out[i] = due
+        self._step_pending(pending, out, now, failed)
+        return out
+
+    def _step_pending(self, pending: list[tuple[int, _Due]], out: list[Estimate | None], now: float,
+                      failed: Callable[[int, Exception], None]) -> None:
+        """Step what :meth:`observe_many` gathered, then finish each (its result in ``out``)."""
+        stepped: list[tuple[int, _Due, Estimate]] = []
+        by_class: dict[type, list[tuple[int, _Due]]] = {}
+        for i, due in pending:
+            by_class.setdefault(type(due.comp.plugin), []).append((i, due))
+        for cls, group in by_class.items():
+            results = None
+            if len(group) > 1:
+                dts = [self._elapsed(due.comp, now) for _, due in group]
+                try:
+                    results = cls.step_many([due.comp.plugin for _, due in group],
+                                            [due.used or None for _, due in group], dts)
+                    if len(results) != len(group):
+                        raise ValueError(f"step_many returned {len(results)} estimates for {len(group)} plug-ins")
+                except Exception:
+                    # none stepped (step_many's contract): each on its own below, so that only a failing
+                    # one is isolated
+                    results = None
+            if results is None:
+                stepped += [(i, due, self._step(due.comp, due.used, now, due.seq)) for i, due in group]
+                continue
+            for (i, due), result in zip(group, results):
+                due.comp.last_step = now
+                stepped.append((i, due, self._stepped(due.comp, result, now, due.seq)))
+        for i, due, estimate in stepped:
+            try:
+                out[i] = self._finish(due, estimate, now)
+            except Exception as exc:
+                failed(i, exc)
+
+    def _used(self, comp: Component, evidence: dict[str, float]) -> dict[str, float]:
+        """What of the evidence the component's model reads (after demand gating); counts it as applied."""
+        assert comp.plugin is not None and comp.deriver is not None
         names = comp.plugin.model.observation_names
         used = {k: v for k, v in comp.deriver.gate(evidence).items() if k in names}
         if used:
-            c.applied += 1
-        estimate = self._step(comp, used, now, obs.seq)
+            comp.counters.applied += 1
+        return used
+
+    def _finish(self, due: _Due, estimate: Estimate, now: float) -> Estimate:
+        """After the step: relearning or adapting the baseline."""
+        comp = due.comp
         if comp.relearn is not None:
-            return self._relearn(comp, evidence, obs.alive, estimate, now)
-        self._adapt(comp, evidence, estimate, now)
+            return self._relearn(comp, due.evidence, due.alive, estimate, now)
+        self._adapt(comp, due.evidence, estimate, now)
         return estimate
 
     def due(self, est: Estimate) -> bool:
@@ -545,26 +644,40 @@ class DiagnosisEngine:
         comp.plugin = plugin
         comp.deriver.use_model(result.model)
 
-    def _step(self, comp: Component, evidence: dict[str, float] | None, now: float, seq: int | None) -> Estimate:
-        assert comp.plugin is not None
+    def _elapsed(self, comp: Component, now: float) -> float:
         # a gap in the evidence longer than staleness is not predicted over:
         # what happened meanwhile is unknown, and the model's recovery rates
         # alone would carry a failure towards ok
-        dt = min(max(0.0, now - comp.last_step), self.stale_after(comp))
+        return min(max(0.0, now - comp.last_step), self.stale_after(comp))
+
+    def _step(self, comp: Component, evidence: dict[str, float] | None, now: float, seq: int | None) -> Estimate:
+        assert comp.plugin is not None
+        dt = self._elapsed(comp, now)
         comp.last_step = now
         try:
             est = comp.plugin.step(evidence or None, dt)
+        except Exception as exc:
+            return self._failed(comp, exc, now, seq)
+        return self._stepped(comp, est, now, seq)
+
+    def _stepped(self, comp: Component, est: PluginEstimate, now: float, seq: int | None) -> Estimate:
+        """The estimate of a component whose plug-in just returned ``est``."""
+        try:
             comp.last_plugin_estimate = est
             comp.error = ""
             estimate = self._estimate(comp, now, seq)  # validates what the plug-in returned
-        except Exception as exc:  # a failing plug-in is isolated: ERROR for this component only
-            comp.counters.plugin_errors += 1
-            comp.last_plugin_estimate = None
-            comp.error = f"plug-in {comp.rule.plugin} failed: {type(exc).__name__}: {exc}"[:500]
-            if comp.counters.plugin_errors <= 3 or comp.counters.plugin_errors % 1000 == 0:
-                log.error("%s/%s: %s", comp.robot, comp.name, comp.error)
-            estimate = self._estimate(comp, now, seq)
+        except Exception as exc:
+            return self._failed(comp, exc, now, seq)
         return self._publish(comp, estimate)
+
+    def _failed(self, comp: Component, exc: Exception, now: float, seq: int | None) -> Estimate:
+        """A failing plug-in is isolated: ERROR for this component only."""
+        comp.counters.plugin_errors += 1
+        comp.last_plugin_estimate = None
+        comp.error = f"plug-in {comp.rule.plugin} failed: {type(exc).__name__}: {exc}"[:500]
+        if comp.counters.plugin_errors <= 3 or comp.counters.plugin_errors % 1000 == 0:
+            log.error("%s/%s: %s", comp.robot, comp.name, comp.error)
+        return self._publish(comp, self._estimate(comp, now, seq))
 
     def stale_after(self, comp: Component) -> float:
         """The configured limit, or three times the longest recent sampling interval (at least 15 s)."""

@@ -54,6 +54,7 @@ from qbfd.common.logs import RateLimitedLog, worth_logging
 from qbfd.common.schema import (
     Estimate,
     FleetState,
+    Observation,
     RobotState,
     decode_observation_fast,
     decode_robot_state,
@@ -82,6 +83,9 @@ STATES_EVERY = 0.1
 #: Keys with a declared publisher (a put through one costs 0.7 µs, a session put 3 µs); beyond, session
 #: puts: declaring one costs the more the more there are (60 µs at 2,000, 0.5 ms at 12,000 on this machine).
 MAX_PUBLISHERS = 2000
+#: Observations of known components taken in, and their filters stepped, together (at most): a
+#: burst is what arrived since the last pass, so under light load it is one observation.
+BURST = 64
 #: The intake hands the loop over at least this often (s) while a backlog lasts.
 YIELD_SECONDS = 0.01
 #: Seconds of recombination per publication of the states: robots beyond it wait for the next one.
@@ -611,15 +615,22 @@ class DiagnoserService:
                 for est in self.engine.agent_alive(parsed.robot, payload == b"1", now):
                     self._emit_estimate(est)
             return
+        obs = self._decode(key, payload)
+        if obs is None:
+            return
+        est = self.engine.observe(obs, now)
+        self._observed(key, obs, est)
+
+    def _decode(self, key: str, payload: bytes) -> Observation | None:
+        """The observation put on ``key``, None (counted and logged rate-limited) when refused."""
         self.counters.received += 1
         ids = self._obs_ids.get(key)
-        known = ids is not None
-        if not known:
+        if ids is None:
             try:
                 parsed = keys.parse_key(key)
             except InvalidNameError:
                 self.counters.bad_keys += 1
-                return
+                return None
             ids = (parsed.robot, parsed.component)  # type: ignore[assignment]
         try:
             obs = decode_observation_fast(payload)
@@ -628,16 +639,45 @@ class DiagnoserService:
             undecodable[exc.reason] = undecodable.get(exc.reason, 0) + 1
             if worth_logging(self.counters.decode_errors):
                 log.warning("refused observation on %.200s (%d so far): %s", key, self.counters.decode_errors, exc)
-            return
+            return None
         if (obs.robot, obs.component) != ids:
             # a payload must not speak for another component than its key
             self.counters.mismatched_keys += 1
-            return
-        est = self.engine.observe(obs, now)
-        if not known and ids in self.engine.components:
-            self._obs_ids[key] = ids  # type: ignore[assignment]
+            return None
+        return obs
+
+    def _observed(self, key: str, obs: Observation, est: Estimate | None) -> None:
+        """After the engine took ``obs`` in: its key remembered once its component exists, ``est`` published or held."""
+        if key not in self._obs_ids:
+            ids = (obs.robot, obs.component)
+            if ids in self.engine.components:
+                self._obs_ids[key] = ids
         if est is not None:
             self._step_estimate(est)
+
+    def _handle_burst(self, burst: list[tuple[str, Any, bytes]]) -> None:
+        """Observations of known components, in order, their plug-ins stepped together (engine.observe_many)."""
+        decoded: list[tuple[str, Observation]] = []
+        for _, key, payload in burst:
+            try:
+                obs = self._decode(key, payload)
+            except Exception:  # one bad message never kills the service
+                self._errors("handle", "while handling obs on %.200s", key)
+                continue
+            if obs is not None:
+                decoded.append((key, obs))
+        if not decoded:
+            return
+
+        def failed(obs: Observation, _exc: Exception) -> None:
+            self._errors("handle", "while handling obs of %.200s/%.200s", obs.robot, obs.component)
+
+        estimates = self.engine.observe_many([obs for _, obs in decoded], self.clock(), failed)
+        for (key, obs), est in zip(decoded, estimates):
+            try:
+                self._observed(key, obs, est)
+            except Exception:
+                self._errors("handle", "while publishing the estimate of %.200s", key)
 
     async def _drain(self) -> None:
         assert self._wake is not None and self._stop is not None
@@ -645,25 +685,36 @@ class DiagnoserService:
             await self._wake.wait()
             self._wake.clear()
             self._wake_pending = False
-            handled = 0
             since = time.monotonic()
-            while self._queue:
-                kind, key, payload = self._queue.popleft()
-                if kind == "obs" and self._new_component(key):
-                    # a component seen for the first time waits behind the known ones: a burst of
-                    # invented names costs their creation, which must not delay real estimates
-                    if len(self._newcomers) < self._queue_limit:
-                        self._newcomers.append((kind, key, payload))
-                    else:
-                        self.counters.dropped_queue_full += 1
-                    continue
-                self._handle_safely(kind, key, payload)
-                handled += 1
-                if handled % 32 == 0 and time.monotonic() - since > YIELD_SECONDS:
+            queue, burst = self._queue, []
+            while queue:
+                kind, key, payload = item = queue.popleft()
+                if kind == "obs":
+                    if self._new_component(key):
+                        # a component seen for the first time waits behind the known ones: a burst of
+                        # invented names costs their creation, which must not delay real estimates
+                        if len(self._newcomers) < self._queue_limit:
+                            self._newcomers.append(item)
+                        else:
+                            self.counters.dropped_queue_full += 1
+                        continue
+                    burst.append(item)
+                    if len(burst) < BURST and queue:
+                        continue
+                    self._handle_burst(burst)
+                    burst = []
+                else:
+                    if burst:  # what came before it first: order is kept
+                        self._handle_burst(burst)
+                        burst = []
+                    self._handle_safely(kind, key, payload)
+                if time.monotonic() - since > YIELD_SECONDS:
                     # the ticker, the states, queries' resets and shutdown run between: a backlog
                     # of observations never holds them for longer than this
                     await asyncio.sleep(0)
                     since = time.monotonic()
+            if burst:
+                self._handle_burst(burst)
             for _ in range(min(NEWCOMERS_PER_PASS, len(self._newcomers))):
                 self._handle_safely(*self._newcomers.popleft())
             if self._newcomers:

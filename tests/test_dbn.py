@@ -245,3 +245,110 @@ def test_rows_advanced_by_fractional_slices_are_rows_of_the_clipped_power(seed):
         assert (rows >= 0).all()
         np.testing.assert_allclose(rows.sum(axis=1), 1.0, atol=1e-14)
         np.testing.assert_allclose(rows, power.matrix(x), rtol=0, atol=1e-12)
+
+
+def _shared_transition_models(rng: random.Random, n_states: int, count: int) -> list[CompiledModel]:
+    """``count`` models of one transition and their own observations, bins and CPTs (learned baselines)."""
+    first = random_compiled(rng, n_states=n_states, n_obs=rng.randint(1, 5))
+    models = []
+    for _ in range(count):
+        raw = random_compiled(rng, n_states=n_states, n_obs=rng.randint(1, 5))
+        raw["transition"] = first["transition"]
+        models.append(CompiledModel.from_dict(raw))
+    return models
+
+
+def _reading(rng: random.Random, model: CompiledModel, p_missing: float = 0.3) -> dict[str, float] | None:
+    if rng.random() < 0.1:
+        return None  # predict only
+    out = {o.name: float(rng.uniform(-10.0, 110.0)) for o in model.observations if rng.random() >= p_missing}
+    if rng.random() < 0.2:
+        out["not_in_the_model"] = 5.0  # carries nothing, as in QbfdFilter.update
+    return out
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_filters_stepped_together_equal_each_stepped_on_its_own(seed):
+    """step_filters over a burst (three transitions, one without fractional powers, own bins and CPTs per row,
+    per-row elapsed time, missing and unknown observations, predict-only rows) equals QbfdFilter.step per row."""
+    from qbfd.diagnoser.dbn import step_filters
+
+    rng = random.Random(seed)
+    models = _shared_transition_models(rng, 4, 12) + _shared_transition_models(rng, 3, 6)
+    stiff = random_compiled(rng, n_states=3, n_obs=2, eq14=False)
+    # a rotation-like chain: complex eigenvalues, so only whole slices can be applied (carried fractions)
+    stiff["transition"] = [[0.1, 0.9, 0.0], [0.0, 0.1, 0.9], [0.9, 0.0, 0.1]]
+    models += [CompiledModel.from_dict(stiff)] * 3
+    assert not TransitionPower(models[-1].transition).fractional
+    together = [QbfdFilter(m) for m in models]
+    alone = [QbfdFilter(m) for m in models]
+    for _ in range(40):
+        burst = rng.sample(range(len(models)), rng.randint(1, len(models)))
+        evidence = [_reading(rng, models[i]) for i in burst]
+        slices = [rng.choice([1.0, 0.0, rng.uniform(0.0, 7.0)]) for _ in burst]
+        decisions = step_filters([together[i] for i in burst], evidence, slices)
+        for i, ev, x, d in zip(burst, evidence, slices, decisions):
+            expected = alone[i].step(ev, x)
+            np.testing.assert_allclose(together[i].belief, alone[i].belief, rtol=0, atol=1e-12)
+            assert d.diagnosis == expected.diagnosis and d.detection == expected.detection
+            assert d.p_failure == pytest.approx(expected.p_failure, abs=1e-12)
+            assert list(d.posterior) == list(expected.posterior)
+            np.testing.assert_allclose(list(d.posterior.values()), list(expected.posterior.values()), atol=1e-12)
+    assert [f.steps for f in together] == [f.steps for f in alone]
+    assert all(np.isclose(f.belief.sum(), 1.0, atol=1e-12) for f in together)
+
+
+def test_filters_stepped_together_follow_the_plain_forward_filter_in_whole_slices():
+    """A burst of one slice each, every step: each row follows the pure-Python forward filter of its own model."""
+    from qbfd.diagnoser.dbn import step_filters
+
+    rng = random.Random(11)
+    raws = []
+    for _ in range(5):
+        raw = random_compiled(rng, n_states=4, n_obs=3)
+        raw["transition"] = raws[0]["transition"] if raws else raw["transition"]
+        raws.append(raw)
+    models = [CompiledModel.from_dict(r) for r in raws]
+    filters = [QbfdFilter(m) for m in models]
+    traces = [random_evidence(rng, r, 60, p_missing=0.4) for r in raws]
+    beliefs = [[] for _ in raws]
+    for t in range(60):
+        step_filters(filters, [tr[t] for tr in traces], [1.0] * len(filters))
+        for b, f in zip(beliefs, filters):
+            b.append(f.belief.copy())
+    for raw, trace, got in zip(raws, traces, beliefs):
+        np.testing.assert_allclose(np.array(got), np.array(forward_filter(raw, trace)), rtol=0, atol=1e-9)
+
+
+def test_impossible_evidence_in_a_burst_is_discarded_for_its_row_only():
+    """A row whose evidence is impossible keeps its predicted belief and counts it; the rows beside it update."""
+    from qbfd.diagnoser.dbn import step_filters
+
+    raw = random_compiled(random.Random(3), 3, 1)
+    raw["observations"][0]["cpt"] = [[1.0] + [0.0] * len(raw["observations"][0]["edges"])] * 3
+    model = CompiledModel.from_dict(raw)
+    together, alone = [QbfdFilter(model) for _ in range(3)], [QbfdFilter(model) for _ in range(3)]
+    evidence = [{"o0": 1e9}, {"o0": -5.0}, {"o0": 1e9}]  # the top bin: probability zero under every state
+    step_filters(together, evidence, [0.5, 1.0, 2.5])
+    for f, ev, x in zip(alone, evidence, [0.5, 1.0, 2.5]):
+        f.step(ev, x)
+    assert [f.rejected_updates for f in together] == [1, 0, 1] == [f.rejected_updates for f in alone]
+    np.testing.assert_allclose([f.belief for f in together], [f.belief for f in alone], rtol=0, atol=1e-12)
+
+
+def test_a_burst_that_raises_steps_none_of_its_filters():
+    """A value that cannot be binned in one row raises, and every filter of the burst is left as it was."""
+    from qbfd.diagnoser.dbn import step_filters
+
+    rng = random.Random(5)
+    models = _shared_transition_models(rng, 3, 4)
+    filters = [QbfdFilter(m) for m in models]
+    step_filters(filters, [_reading(rng, m, p_missing=0.0) for m in models], [1.0] * 4)
+    before = [(f.belief.copy(), f.steps, f.rejected_updates) for f in filters]
+    evidence = [{o.name: 1.0 for o in m.observations} for m in models]
+    evidence[2] = {models[2].observations[0].name: "not a number"}  # type: ignore[dict-item]
+    with pytest.raises(TypeError):
+        step_filters(filters, evidence, [0.5, 1.0, 2.0, 3.0])
+    for f, (belief, steps, rejected) in zip(filters, before):
+        np.testing.assert_array_equal(f.belief, belief)
+        assert (f.steps, f.rejected_updates) == (steps, rejected)

@@ -74,6 +74,19 @@ class DiagnosisPlugin:
         """Advance by ``dt`` seconds and take ``evidence`` into account (None: no evidence)."""
         raise NotImplementedError
 
+    @classmethod
+    def step_many(
+        cls, plugins: "list[DiagnosisPlugin]", evidence: "list[Mapping[str, float] | None]", dts: list[float]
+    ) -> "list[PluginEstimate]":
+        """:meth:`step` of several plug-ins of this class, one evidence and ``dt`` each, in order.
+
+        The service steps a burst of observations with one call per class; a
+        method that can vectorise over components overrides this. An
+        exception means none of them stepped: the caller then steps each on
+        its own, so only a failing one is isolated.
+        """
+        return [p.step(e, dt) for p, e, dt in zip(plugins, evidence, dts)]
+
     def slices(self, dt: float) -> float:
         """``dt`` seconds as a number of the model's time slices (never negative)."""
         return max(0.0, float(dt)) / self.model.slice_seconds

@@ -11,7 +11,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from qbfd.common.compiled import CompiledModel
-from qbfd.diagnoser.dbn import QbfdFilter
+from qbfd.diagnoser.dbn import QbfdFilter, step_filters
 from qbfd.diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings
 
 
@@ -32,6 +32,18 @@ class QbfdPlugin(DiagnosisPlugin):
     def step(self, evidence: Mapping[str, float] | None, dt: float) -> PluginEstimate:
         d = self.filter.step(evidence, self.slices(dt))
         return PluginEstimate(d.posterior, d.p_failure, d.detection, d.diagnosis)
+
+    @classmethod
+    def step_many(
+        cls, plugins: list[DiagnosisPlugin], evidence: list[Mapping[str, float] | None], dts: list[float]
+    ) -> list[PluginEstimate]:
+        """The burst's filters stepped at once (:func:`diagnoser.dbn.step_filters`)."""
+        if cls.step is not QbfdPlugin.step:  # a subclass with evidence of its own (qbfd_soft): one by one
+            return super().step_many(plugins, evidence, dts)
+        filters = [p.filter for p in plugins]  # type: ignore[attr-defined]
+        slices = [p.slices(dt) for p, dt in zip(plugins, dts)]
+        return [PluginEstimate(d.posterior, d.p_failure, d.detection, d.diagnosis)
+                for d in step_filters(filters, evidence, slices)]
 
     def snapshot(self) -> dict[str, Any]:
         return {"belief": self.filter.belief.tolist()}

@@ -1,0 +1,174 @@
+"""A burst of observations through DiagnosisEngine.observe_many equals the same observations one by one.
+
+The engine steps the plug-ins of a burst together (the QBFD filter's batched
+form); the reference is :meth:`DiagnosisEngine.observe`, the path every other
+engine test checks, on a second engine fed the same stream.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+
+import pytest
+
+from qbfd.common.schema import Observation
+from qbfd.diagnoser.config import load_config
+from qbfd.diagnoser.engine import DiagnosisEngine
+from qbfd.diagnoser.plugins.qbfd import QbfdPlugin
+
+RULES = """
+[[components]]
+match = "soft*"
+plugin = "qbfd_soft"
+[[components]]
+match = "kf*"
+plugin = "mmae"
+[[components]]
+match = "sig*"
+plugin = "fault_signature"
+"""
+NAMES = [f"c{i}" for i in range(24)] + ["soft0", "soft1", "soft2", "kf0", "kf1", "sig0", "sig1"]
+
+
+def engine(tmp_path) -> DiagnosisEngine:
+    path = tmp_path / "diagnoser.toml"
+    path.write_text("[diagnoser]\nwarmup = 8.0\nwarmup_min_samples = 4\nstale_after = 6.0\nadapt_every = 5.0\n"
+                    "adapt_window = 10\n" + RULES)
+    return DiagnosisEngine(load_config(path))
+
+
+def stream(seed: int) -> list[tuple[float, Observation]]:
+    """Two robots' components at about 1 Hz over 80 s, each its own normal level, with deadlocks, endless loops,
+    crashes, a silent spell, repeats and sequence numbers going back, in arrival order."""
+    rng = random.Random(seed)
+    out = []
+    for robot in ("r1", "r2"):
+        for name in NAMES:
+            base = {"cpu": rng.uniform(5, 60), "memory": rng.uniform(2e7, 2e8), "threads": float(rng.randint(2, 12)),
+                    "msg_rate": rng.uniform(1, 50), "console_rate": rng.uniform(0, 5)}
+            fault_at = 1000.0 + rng.uniform(25, 60)
+            fault = rng.choice(["deadlock", "loop", "crash", None])
+            t, seq = 1000.0 + rng.uniform(0, 1), 0
+            while t < 1080.0:
+                alive, metrics = True, {k: v * rng.uniform(0.9, 1.1) for k, v in base.items()}
+                if fault and fault_at <= t < fault_at + 10:
+                    if fault == "deadlock":
+                        metrics.update(cpu=0.0, msg_rate=0.0, console_rate=0.0)
+                    elif fault == "loop":
+                        metrics.update(cpu=99.0, msg_rate=0.0)
+                    else:
+                        alive, metrics = False, {"msg_rate": 0.0, "console_rate": 0.0}
+                obs = Observation(robot=robot, component=name, seq=seq, t=t, interval=1.0, alive=alive, metrics=metrics)
+                out.append((t + rng.uniform(0, 0.05), obs))
+                if rng.random() < 0.03:
+                    out.append((t + 0.06, obs))  # a repeat: out of order
+                seq += 1
+                t += rng.uniform(0.8, 1.2) if not (1040 <= t < 1048 and name == "c3") else 9.0  # c3 goes quiet once
+    return sorted(out, key=lambda item: item[0])
+
+
+def same(a, b) -> None:
+    if a is None or b is None:
+        assert a is b
+        return
+    x, y = a.model_dump(), b.model_dump()
+    assert x.keys() == y.keys()
+    for k in x:
+        if k == "posterior":
+            assert list(x[k]) == list(y[k])
+            assert list(x[k].values()) == pytest.approx(list(y[k].values()), abs=1e-9)
+        elif isinstance(x[k], float):
+            assert x[k] == pytest.approx(y[k], abs=1e-9), k
+        else:
+            assert x[k] == y[k], k
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_bursts_give_the_estimates_of_one_observation_at_a_time(tmp_path, seed):
+    """Every estimate of every observation is the same, whatever the bursts (1 to 80 observations, several of
+    one component in some), over warm-up, adaptation, failures, repeats and a stale spell; QBFD rows were
+    stepped together."""
+    one, many = engine(tmp_path), engine(tmp_path)
+    items = stream(seed)
+    rng = random.Random(100 + seed)
+    stepped_together = []
+    seen: set[tuple[str, str]] = set()
+    original = QbfdPlugin.step_many.__func__
+
+    def counting(cls, plugins, evidence, dts):
+        stepped_together.append(len(plugins))
+        return original(cls, plugins, evidence, dts)
+
+    QbfdPlugin.step_many = classmethod(counting)  # type: ignore[method-assign]
+    try:
+        i = 0
+        while i < len(items):
+            size = rng.choice([1, 2, 5, 17, 80])
+            burst = items[i:i + size]
+            now = burst[-1][0]
+            got = many.observe_many([o for _, o in burst], now)
+            expected = [one.observe(o, now) for _, o in burst]
+            for g, e in zip(got, expected):
+                same(g, e)
+            seen.update((g.level, g.diagnosis) for g in got if g is not None)
+            for t in range(math.floor(burst[0][0]), math.floor(now)):
+                if t % 3 == 0:  # ticks between bursts, as the service's
+                    ticked = many.tick(now)
+                    for g, e in zip(ticked, one.tick(now)):
+                        same(g, e)
+                    seen.update((g.level, g.diagnosis) for g in ticked)
+            i += size
+    finally:
+        QbfdPlugin.step_many = classmethod(original)  # type: ignore[method-assign]
+    assert max(stepped_together) >= 20  # the burst's QBFD rows in one call
+    # the comparison went through warm-up, health, each failure and a stale spell
+    levels = {level for level, _ in seen}
+    assert {"WARN", "OK", "ERROR", "STALE"} <= levels, seen
+    assert {"deadlock", "crash"} <= {d for level, d in seen if level == "ERROR"}, seen
+    for key, c in one.components.items():
+        assert c.counters == many.components[key].counters
+
+
+def test_a_plugin_that_raises_in_a_burst_is_isolated(tmp_path, monkeypatch):
+    """step_many raising sends the burst one by one: only the failing component reads ERROR plug-in failed."""
+    eng = engine(tmp_path)
+    items = [o for _, o in stream(7) if o.robot == "r1" and o.component.startswith("c")]
+    now = 0.0
+    for k in range(0, 400, 40):
+        now = items[k + 39].t
+        eng.observe_many(items[k:k + 40], now)
+    broken = eng.components[("r1", "c5")].plugin
+    real_step = type(broken).step
+
+    def step(self, evidence, dt):
+        if self is broken:
+            raise FloatingPointError("boom")
+        return real_step(self, evidence, dt)
+
+    monkeypatch.setattr(type(broken), "step", step)
+    monkeypatch.setattr(QbfdPlugin, "step_many", classmethod(lambda cls, plugins, ev, dts: [p.step(e, d) for p, e, d in zip(plugins, ev, dts)]))
+    burst = [o for o in items[400:480]]
+    results = eng.observe_many(burst, burst[-1].t)
+    by_name = {o.component: r for o, r in zip(burst, results) if r is not None}
+    assert by_name["c5"].level == "ERROR" and "plug-in qbfd failed: FloatingPointError: boom" in by_name["c5"].message
+    assert all("failed" not in r.message for n, r in by_name.items() if n != "c5")
+    assert eng.components[("r1", "c5")].counters.plugin_errors >= 1
+
+
+def test_an_observation_that_raises_in_a_burst_loses_none_of_the_others(tmp_path, monkeypatch):
+    """An exception while taking one observation in goes to on_error; the burst's others are estimated."""
+    eng = engine(tmp_path)
+    items = [o for _, o in stream(8) if o.robot == "r2"][:300]
+    eng.observe_many(items[:200], items[199].t)
+    deriver = eng.components[("r2", "c2")].deriver
+    monkeypatch.setattr(deriver, "derive", lambda now, evidence: (_ for _ in ()).throw(KeyError("bad")))
+    errors = []
+    burst = items[200:300]
+    results = eng.observe_many(burst, burst[-1].t, lambda o, exc: errors.append((o.component, type(exc))))
+    assert errors and all(e == ("c2", KeyError) for e in errors)
+    assert all(r is None for o, r in zip(burst, results) if o.component == "c2")
+    assert all(r is not None for o, r in zip(burst, results) if o.component in ("c1", "c7"))
+    last = [o for o in burst if o.component == "c2"][-1]
+    with pytest.raises(KeyError):  # without on_error, it is the caller's
+        eng.observe_many([last.model_copy(update={"seq": last.seq + 1, "t": last.t + 1.0})], last.t + 1.0)
