@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import faulthandler
+import gc
 import logging
 import os
 import signal
@@ -75,8 +76,9 @@ log = logging.getLogger("qbfd.diagnoser")
 SHUTDOWN_SECONDS = 1.0
 #: ... and if the interpreter cannot even run the timer that ends it, this long after that (exit status 1).
 SHUTDOWN_BACKSTOP = 0.5
-#: Observations of new components taken per pass of the intake, once the known ones are done.
-NEWCOMERS_PER_PASS = 100
+#: Seconds of each pass of the intake given to observations of new components, once the known ones are
+#: done: creating one costs 0.3 to 2 ms, and a hundred of them in a row held real estimates up to 0.2 s.
+NEWCOMERS_SECONDS = 0.01
 #: Robot and fleet states follow a change of level at once, but never more than twice their cost, nor
 #: this long, after the last time (and every slice anyway).
 STATES_EVERY = 0.1
@@ -93,9 +95,10 @@ STATES_BUDGET = 0.02
 #: The interpreter's thread switch interval in the diagnoser process, s (Python's default is 0.005); in a
 #: flood of 100,000 invented names real observations waited a median of 0.3 s at 0.5 ms, 0.9 s at 5 ms.
 SWITCH_INTERVAL = 0.001
-#: Components the periodic step takes between two turns of the intake: with very many, one
-#: step over them all would hold real estimates back (about 10 ms each chunk).
-TICK_CHUNK = 2000
+#: Components the periodic step takes at a time; between two chunks the intake runs once the step has
+#: had YIELD_SECONDS: with very many components, one step over them all would hold real estimates back
+#: (a chunk costs 0.5 ms, and 20 ms when every one of them publishes, as a flood's do when they go stale).
+TICK_CHUNK = 100
 #: At most this long undeclaring publishers when stopping; the session's close takes the rest.
 UNDECLARE_SECONDS = 0.3
 
@@ -691,6 +694,11 @@ class DiagnoserService:
                 kind, key, payload = item = queue.popleft()
                 if kind == "obs":
                     if self._new_component(key):
+                        if len(self.engine.components) >= self.settings.max_components:
+                            # refused at once (counted as the engine counts it), not queued as a newcomer:
+                            # the refusal costs microseconds, a pass of the newcomers' lane far more
+                            self._handle_safely(kind, key, payload)
+                            continue
                         # a component seen for the first time waits behind the known ones: a burst of
                         # invented names costs their creation, which must not delay real estimates
                         if len(self._newcomers) < self._queue_limit:
@@ -715,9 +723,13 @@ class DiagnoserService:
                     since = time.monotonic()
             if burst:
                 self._handle_burst(burst)
-            for _ in range(min(NEWCOMERS_PER_PASS, len(self._newcomers))):
-                self._handle_safely(*self._newcomers.popleft())
-            if self._newcomers:
+            # the newcomers' lane, for at most NEWCOMERS_SECONDS a pass: then what arrived meanwhile
+            newcomers, until = self._newcomers, time.monotonic() + NEWCOMERS_SECONDS
+            while newcomers:
+                self._handle_safely(*newcomers.popleft())
+                if time.monotonic() > until:
+                    break
+            if newcomers:
                 self._wake_set()  # the next ones in the next pass, after whatever came meanwhile
                 await asyncio.sleep(0)
             if self._dirty_states:
@@ -814,8 +826,10 @@ class DiagnoserService:
                     self._errors("counters", "while logging the counters")
 
     async def _tick_components(self, now: float) -> None:
-        """The engine's tick and hints over every component, TICK_CHUNK at a time, each chunk on its own."""
+        """The engine's tick and hints over every component, TICK_CHUNK at a time, each chunk on its own;
+        the intake runs whenever the tick has had YIELD_SECONDS."""
         components = list(self.engine.components.values())  # one C call: the intake may add some meanwhile
+        until = time.monotonic() + YIELD_SECONDS
         for start in range(0, len(components), TICK_CHUNK):
             chunk = components[start:start + TICK_CHUNK]
             try:
@@ -826,8 +840,9 @@ class DiagnoserService:
                 self._emit_hints(now, chunk)
             except Exception:
                 self._errors("hints", "during the periodic step (hints)")
-            if start + TICK_CHUNK < len(components):
+            if start + TICK_CHUNK < len(components) and time.monotonic() > until:
                 await asyncio.sleep(0)
+                until = time.monotonic() + YIELD_SECONDS
 
     def _tick_estimates(self, now: float, components: list[Any] | None = None) -> None:
         for est in self.engine.tick(now, components):
@@ -949,6 +964,59 @@ class _ShutdownDeadline:
         os._exit(0)
 
 
+#: How often the process's objects are moved out of the collector's sight (see HeapPolicy), s.
+FREEZE_EVERY = 1.0
+#: How often the collector looks at every object all the same, s: frees cycles among frozen objects.
+FULL_COLLECTION_EVERY = 3600.0
+
+
+class HeapPolicy:
+    """When the interpreter's cyclic garbage collector looks at which objects, in the diagnoser process.
+
+    Its full collections traverse every tracked object: with 20,000
+    components (about a million objects) one took 0.25 s, and while a
+    flood of new components grows the heap they come at every quarter of
+    growth, holding the loop, and real estimates, that long each time.
+    What lives long here (components, their filters and histories) is
+    acyclic and freed by reference counting (the cyclic garbage the engine
+    makes is a few closures of each model compile, about 300 objects in
+    15,000 observations with adaptations, young and collected within
+    milliseconds), so every FREEZE_EVERY the objects alive are frozen
+    (``gc.freeze``, a constant-time splice): the collector then sees only
+    what is newer. Every FULL_COLLECTION_EVERY they are thawed and collected
+    once, so that cycles among them are still freed; that pause is logged.
+    """
+
+    def __init__(self, freeze_every: float = FREEZE_EVERY, full_every: float = FULL_COLLECTION_EVERY):
+        self.freeze_every, self.full_every = freeze_every, full_every
+        self.full_collections = 0
+
+    async def run(self) -> None:
+        """Until cancelled; a full collection when the period starts, then at every ``full_every``."""
+        full_at = time.monotonic()
+        try:
+            while True:
+                if time.monotonic() >= full_at:
+                    full_at = time.monotonic() + self.full_every
+                    self.collect()
+                gc.freeze()
+                await asyncio.sleep(self.freeze_every)
+        finally:
+            gc.unfreeze()
+
+    def collect(self) -> float:
+        """Thaw, collect everything, freeze again; returns the seconds it took."""
+        start = time.monotonic()
+        gc.unfreeze()
+        found = gc.collect()
+        gc.freeze()
+        took = time.monotonic() - start
+        self.full_collections += 1
+        (log.info if took < 0.1 else log.warning)(
+            "full garbage collection: %d unreachable objects found in %.0f ms", found, took * 1000)
+        return took
+
+
 def run_forever(
     session: zenoh.Session,
     config: LoadedConfig,
@@ -970,15 +1038,15 @@ def run_forever(
             # bytecodes of whatever is running, so the deadline starts even while the
             # loop is busy with a flood
             signal.signal(sig, deadline.request)
-        if metrics is None:
-            await service.run()
-            return
-        from qbfd.diagnoser.metrics import register
+        helpers = [asyncio.create_task(HeapPolicy().run())]
+        if metrics is not None:
+            from qbfd.diagnoser.metrics import register
 
-        probe = asyncio.create_task(register(service, metrics.registry).run())
+            helpers.append(asyncio.create_task(register(service, metrics.registry).run()))
         try:
             await service.run()
         finally:
-            probe.cancel()
+            for h in helpers:
+                h.cancel()
 
     asyncio.run(main())

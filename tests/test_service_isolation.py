@@ -341,7 +341,7 @@ def test_a_stop_request_ends_the_process_even_while_the_interpreter_lock_is_held
 
 def test_observations_of_known_components_go_before_those_of_new_ones():
     """500 new names queued before one observation of a known component: its estimate is put first; the new ones
-    follow NEWCOMERS_PER_PASS at a time, all of them in the end."""
+    follow, NEWCOMERS_SECONDS of each pass, all of them in the end."""
     session = Session()
     # a slice of 1 ms: the known component's second estimate is due, whatever it changed
     config = load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1, "slice": 0.001})
@@ -374,7 +374,6 @@ def test_observations_of_known_components_go_before_those_of_new_ones():
     estimates = [k for k, _ in session.puts if k.endswith("/estimate")]
     assert estimates[0] == keys.estimate_key("r1", "real")
     assert len(service.engine.components) == 501
-    assert service_module.NEWCOMERS_PER_PASS < 500
 
 
 def test_the_counter_line_warns_in_the_minute_a_trouble_count_grew_only(caplog):
@@ -433,3 +432,41 @@ def test_the_parsed_key_cache_never_outgrows_the_engine_whatever_removed_a_compo
         service.engine.remove("r1", "a")
     service._forget(clock[0])
     assert set(service._obs_ids) == {keys.obs_key("r1", "b")}
+
+
+class _Cycle:
+    def __init__(self) -> None:
+        self.me = self
+
+
+def test_the_heap_policy_hides_long_lived_objects_from_the_collector_and_still_frees_their_cycles():
+    """While the policy runs, what was alive is frozen (a collection does not even look at it, so a cycle among
+    frozen objects survives it); its full collection thaws and frees such a cycle; cancelled, nothing stays frozen."""
+    import gc
+    import weakref
+
+    policy = service_module.HeapPolicy(freeze_every=0.01, full_every=3600.0)
+
+    async def run():
+        task = asyncio.create_task(policy.run())
+        deadline = time.monotonic() + 5.0
+        while gc.get_freeze_count() == 0 and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)  # polled with the deadline
+        assert gc.get_freeze_count() > 0 and policy.full_collections == 1  # one when it starts
+        cycle = _Cycle()
+        alive = weakref.ref(cycle)
+        gc.freeze()  # as the policy's next turn would
+        del cycle
+        gc.collect()
+        assert alive() is not None  # frozen: out of the collector's sight
+        policy.collect()
+        assert alive() is None and policy.full_collections == 2
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    try:
+        asyncio.run(run())
+    finally:
+        gc.unfreeze()
+    assert gc.get_freeze_count() == 0

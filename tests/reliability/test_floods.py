@@ -267,9 +267,9 @@ def test_a_hundred_thousand_invented_names_keep_real_estimates_on_time(tmp_path)
           f"{len(unanswered)}; get p50 {sorted(gets)[len(gets) // 2]:.3f} s max {max(gets):.3f} s; "
           f"RSS {rss_before:.0f} -> max {max(rss):.0f} MiB; SIGTERM {stopped:.2f} s")
     print(f"after the flood: real lags p50 {after[len(after) // 2]:.3f} s max {after[-1]:.3f} s over {len(after)}")
-    # while the names are taken in (about 12 s on this machine) the real observations wait behind them: a p99 of
-    # 1.5 to 2.8 s was measured (the issue asks for 1 s; see the closing note); never lost, and on time after
-    assert p99 < 5.0 and not unanswered
+    # while the names are taken in (about 14 s on this machine) the real observations wait behind them in zenoh's
+    # queue and ours: p99 0.2 to 0.6 s measured; never lost, and on time after
+    assert p99 < 1.0 and not unanswered
     assert after and after[-1] < 1.0 and not unanswered_after
     assert max(gets) < 1.0
     # what CAP components cost, with room: about 13 KiB each was measured at 100,000
