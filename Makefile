@@ -20,8 +20,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# in two workers, then the latency tests with nothing beside them (tests/conftest.py)
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadgroup -m "not alone"
+	$(PY) -m pytest -q -m alone
 
 # router, two simulated robots with a failure schedule, agents, diagnoser and
 # the live view on loopback; prints live correctness and detection latency

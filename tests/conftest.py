@@ -8,16 +8,17 @@ module-scoped fixture (started before the test's) sees the module's, a test
 its own; a test that wants two diagnosers to share a state passes
 ``--state-dir``.
 
-``pytest -n 2 --dist loadgroup`` runs the suite in two pytest-xdist workers (``make test``
-runs one: two still fail on timing, see below): most of its time
-is spent waiting on live processes (warm-ups, outages, quiet periods), not
+``make test`` runs the suite in two pytest-xdist workers
+(``pytest -n 2 --dist loadgroup -m "not alone"``): most of its time is
+spent waiting on live processes (warm-ups, outages, quiet periods), not
 computing. Each file runs whole in one worker, so that its module fixtures
 (a recording, a built wheel) are made once; the files that load the machine
 (:data:`HEAVY`: soaks, floods, benchmarks, the workload suite) run one after
-the other in the same worker, never beside each other. Still failing in two
-workers on a quiet 2-core machine: the flooded diagnoser's SIGTERM (2.2 s against
-2 s) and the agent's count of its own descriptors (one fewer: something of an
-earlier test in the same worker closing one meanwhile).
+the other in the same worker, never beside each other. Then it runs the
+tests marked ``alone`` in one process, with nothing beside them: each
+measures a latency against the issue's bound on this 2-core machine, and a
+neighbouring test's load would be measured with it (the real estimates of a
+flooded diagnoser: p99 0.2 to 0.6 s alone, 1.1 s beside another test).
 """
 
 from __future__ import annotations

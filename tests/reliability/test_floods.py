@@ -195,6 +195,7 @@ def answer_lags(arrivals: dict[tuple[str, int], float], estimated: dict[tuple[st
     return sorted(lags), unanswered
 
 
+@pytest.mark.alone
 def test_a_hundred_thousand_invented_names_keep_real_estimates_on_time(tmp_path):
     """100,000 invented components, as fast as one client puts them, while a real agent's two components go on:
     CAP are taken in and the rest refused (counted), the real components' observations all reach an estimate
