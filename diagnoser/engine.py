@@ -845,7 +845,10 @@ class DiagnosisEngine:
         if omitted:
             levels = {n: levels[n] for n in listed}
         message = _abridged("never seen", missing) if missing else ("no component has reported yet" if not comps else "")
-        return RobotState(
+        # built here from validated names and levels, not validated again: that cost 140 µs at 200
+        # components (every name's pattern checked), construction 8 µs; the numbers made plain and in range
+        result_p = min(1.0, max(0.0, float(result_p)))
+        return RobotState.model_construct(
             robot=robot,
             t=now + self.wall_offset,
             p_failure=result_p,
@@ -868,10 +871,11 @@ class DiagnosisEngine:
             p, level = 0.0, "STALE"
         robots = {n: s.level for n, s in states.items()}
         listed, omitted = _fit(robots, {n: s.p_failure for n, s in states.items()}, set())
-        return FleetState(
+        # built from robot states already validated (ours, or decoded from a shard): not validated again
+        return FleetState.model_construct(
             t=now + self.wall_offset,
-            p_failure=p,
-            expected_failed=expected_failed(s.p_failure for s in states.values()),
+            p_failure=min(1.0, max(0.0, float(p))),
+            expected_failed=max(0.0, float(expected_failed(s.p_failure for s in states.values()))),
             level=level if states else worst([]),
             robots={n: robots[n] for n in listed} if omitted else robots,
             omitted=omitted,
@@ -892,7 +896,7 @@ class DiagnosisEngine:
                 continue
             comp.last_hint = now
             out.append(
-                Hint(
+                Hint.model_construct(  # of a component's validated names and settings: not validated again
                     robot=comp.robot,
                     component=comp.name,
                     t=now + self.wall_offset,

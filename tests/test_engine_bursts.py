@@ -172,3 +172,25 @@ def test_an_observation_that_raises_in_a_burst_loses_none_of_the_others(tmp_path
     last = [o for o in burst if o.component == "c2"][-1]
     with pytest.raises(KeyError):  # without on_error, it is the caller's
         eng.observe_many([last.model_copy(update={"seq": last.seq + 1, "t": last.t + 1.0})], last.t + 1.0)
+
+
+def test_the_states_and_hints_the_engine_builds_unvalidated_are_what_validation_would_make(tmp_path):
+    """Robot states, the fleet state and hints are built without validation: each one, over a stream with
+    failures and stale spells, validates to an equal message and encodes to the same bytes."""
+    from qbfd.common.schema import FleetState, Hint, RobotState, encode
+
+    eng = engine(tmp_path)
+    checked = {"robot": 0, "fleet": 0, "hint": 0}
+    items = stream(4)
+    for k in range(0, len(items), 50):
+        burst = items[k:k + 50]
+        now = burst[-1][0]
+        eng.observe_many([o for _, o in burst], now)
+        states = eng.robot_states(eng.robots(), now)
+        made = [(RobotState, rs, "robot") for rs in states] + [(FleetState, eng.fleet_state(states, now), "fleet")]
+        made += [(Hint, h, "hint") for h in eng.hints(now)]
+        for cls, message, kind in made:
+            again = cls.model_validate(message.model_dump())
+            assert again == message and encode(again) == encode(message)
+            checked[kind] += 1
+    assert checked["robot"] > 100 and checked["fleet"] > 50 and checked["hint"] > 10, checked
