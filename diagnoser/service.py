@@ -79,6 +79,8 @@ SHUTDOWN_BACKSTOP = 0.5
 #: Seconds of each pass of the intake given to observations of new components, once the known ones are
 #: done: creating one costs 0.3 to 2 ms, and a hundred of them in a row held real estimates up to 0.2 s.
 NEWCOMERS_SECONDS = 0.01
+#: ... and with nothing else waiting, this long.
+NEWCOMERS_IDLE_SECONDS = 0.05
 #: Robot and fleet states follow a change of level at once, but never more than twice their cost, nor
 #: this long, after the last time (and every slice anyway).
 STATES_EVERY = 0.1
@@ -184,6 +186,8 @@ class DiagnoserService:
         self._wake_pending = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
+        #: publishers of forgotten components, undeclared a few at a time (see _undeclare_some)
+        self._undeclare: deque[tuple[str, zenoh.Publisher]] = deque()
         # read by the queryable on zenoh's threads: list(d.items()) and list(deque)
         # copy under the GIL in one C call, so a reader never sees a torn state
         self._latest: dict[str, bytes] = {}
@@ -506,11 +510,23 @@ class DiagnoserService:
             for k in drop:
                 pub = self._publishers.pop(k, None)
                 if pub is not None:
-                    try:
-                        pub.undeclare()
-                    except Exception:
-                        self._errors("undeclare", "undeclaring the publisher of %s failed", k)
+                    self._undeclare.append((k, pub))
         self._dirty_states = True
+        self._undeclare_some()
+
+    def _undeclare_some(self) -> None:
+        """Undeclare the publishers of forgotten components for at most YIELD_SECONDS; the rest at the next tick.
+
+        Undeclaring one costs up to a millisecond with a couple of thousand declared, so a few thousand
+        components forgotten at once (invented names) held the loop, and real estimates, for seconds.
+        """
+        until = time.monotonic() + YIELD_SECONDS
+        while self._undeclare and time.monotonic() < until:
+            k, pub = self._undeclare.popleft()
+            try:
+                pub.undeclare()
+            except Exception:
+                self._errors("undeclare", "undeclaring the publisher of %s failed", k)
 
     def _publish_delete(self, key: str) -> None:
         try:
@@ -723,11 +739,14 @@ class DiagnoserService:
                     since = time.monotonic()
             if burst:
                 self._handle_burst(burst)
-            # the newcomers' lane, for at most NEWCOMERS_SECONDS a pass: then what arrived meanwhile
-            newcomers, until = self._newcomers, time.monotonic() + NEWCOMERS_SECONDS
+            # the newcomers' lane: once something else waits, for at most NEWCOMERS_SECONDS a pass, then what
+            # arrived meanwhile; with nothing waiting, up to a few times that (the periodic step and the
+            # states need the loop too)
+            newcomers, start = self._newcomers, time.monotonic()
             while newcomers:
                 self._handle_safely(*newcomers.popleft())
-                if time.monotonic() > until:
+                spent = time.monotonic() - start
+                if spent > NEWCOMERS_SECONDS and (queue or spent > NEWCOMERS_IDLE_SECONDS):
                     break
             if newcomers:
                 self._wake_set()  # the next ones in the next pass, after whatever came meanwhile
@@ -812,6 +831,8 @@ class DiagnoserService:
                     self._forget(now)
                 except Exception:
                     self._errors("forget", "during the periodic step (forget)")
+            elif self._undeclare:
+                self._undeclare_some()
             # over every component, in chunks: the intake runs between them
             await self._tick_components(now)
             try:

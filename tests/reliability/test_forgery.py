@@ -150,11 +150,14 @@ def stack(tmp_path_factory) -> Iterator[Stack]:
 
 
 def forge(session: zenoh.Session, component: str, seq: int, t: float, *, robot: str = ROBOT,
-          incarnation: int | None = None, key: str | None = None) -> None:
+          incarnation: int | None = None, key: str | None = None, every_one: bool = False) -> None:
+    """A forged observation; ``every_one``: congestion control BLOCK, so that none of a burst is dropped on the
+    way (the default, DROP, loses some of thousands put at once, which then are never there to be forgotten)."""
     fields = dict(v=1, robot=robot, component=component, seq=seq, t=t, interval=1.0, alive=True, metrics=NORMAL)
     if incarnation is not None:
         fields["incarnation"] = incarnation
-    session.put(key or keys.obs_key(robot, component), msgpack.packb(fields))
+    congestion = zenoh.CongestionControl.BLOCK if every_one else zenoh.CongestionControl.DROP
+    session.put(key or keys.obs_key(robot, component), msgpack.packb(fields), congestion_control=congestion)
 
 
 def real_incarnation(heard: Heard, component: str) -> int | None:
@@ -236,7 +239,7 @@ def test_thousands_of_invented_names_keep_the_state_within_the_limit_and_are_for
     names = [f"ghost{i}".ljust(64, "g") for i in range(3000)]
     start = time.monotonic()
     for name in names:
-        forge(session, name, 0, time.time())
+        forge(session, name, 0, time.time(), every_one=True)
     wait_for(lambda: any(s.omitted > 0 for at, _, s in heard.snapshot()[2] if at >= start), 20,
              "a robot state counting components it could not list", interval=0.1)
     wait_for(lambda: any(s.level == "STALE" and s.omitted > 0 for at, _, s in heard.snapshot()[2] if at >= start),
