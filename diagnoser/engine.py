@@ -260,8 +260,9 @@ class DiagnosisEngine:
         """:meth:`observe` of a burst, in order, with the plug-ins stepped together.
 
         The components due a step are stepped with one call of their
-        plug-in's ``step_many`` per plug-in class (the QBFD filter's batched
-        form), then each goes on as in :meth:`observe`. A component seen a
+        plug-in's ``step_many`` per plug-in class that ``steps_together``
+        (the QBFD filter's batched form; the others one by one), then each
+        goes on as in :meth:`observe`. A component seen a
         second time in the burst first has the steps gathered so far taken,
         so its observations apply in order. An observation whose handling
         raises is None in the result and given to ``on_error`` (raised when
@@ -304,17 +305,22 @@ class DiagnosisEngine:
             by_class.setdefault(type(due.comp.plugin), []).append((i, due))
         for cls, group in by_class.items():
             results = None
-            if len(group) > 1:
+            if len(group) > 1 and cls.steps_together():
                 dts = [self._elapsed(due.comp, now) for _, due in group]
                 try:
                     results = cls.step_many([due.comp.plugin for _, due in group],
                                             [due.used or None for _, due in group], dts)
-                    if len(results) != len(group):
-                        raise ValueError(f"step_many returned {len(results)} estimates for {len(group)} plug-ins")
                 except Exception:
                     # none stepped (step_many's contract): each on its own below, so that only a failing
                     # one is isolated
                     results = None
+                if results is not None and len(results) != len(group):
+                    # they did step, but which result is whose is unknown: each reads its plug-in failed
+                    wrong = ValueError(f"step_many returned {len(results)} estimates for {len(group)} plug-ins")
+                    for i, due in group:
+                        due.comp.last_step = now
+                        stepped.append((i, due, self._failed(due.comp, wrong, now, due.seq)))
+                    continue
             if results is None:
                 stepped += [(i, due, self._step(due.comp, due.used, now, due.seq)) for i, due in group]
                 continue

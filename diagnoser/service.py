@@ -691,7 +691,11 @@ class DiagnoserService:
         def failed(obs: Observation, _exc: Exception) -> None:
             self._errors("handle", "while handling obs of %.200s/%.200s", obs.robot, obs.component)
 
-        estimates = self.engine.observe_many([obs for _, obs in decoded], self.clock(), failed)
+        try:
+            estimates = self.engine.observe_many([obs for _, obs in decoded], self.clock(), failed)
+        except Exception:  # one bad burst never stops the intake (each observation's own errors go to failed)
+            self._errors("handle", "while handling a burst of %d observations", len(decoded))
+            return
         for (key, obs), est in zip(decoded, estimates):
             try:
                 self._observed(key, obs, est)

@@ -130,30 +130,56 @@ def test_bursts_give_the_estimates_of_one_observation_at_a_time(tmp_path, seed):
         assert c.counters == many.components[key].counters
 
 
-def test_a_plugin_that_raises_in_a_burst_is_isolated(tmp_path, monkeypatch):
-    """step_many raising sends the burst one by one: only the failing component reads ERROR plug-in failed."""
+def test_a_plugin_that_raises_in_a_burst_is_isolated_and_no_filter_steps_twice(tmp_path, monkeypatch):
+    """A QBFD plug-in whose step raises in a burst: the batched step raises and steps none (all or none), the
+    engine steps each on its own, so only that component reads ERROR plug-in failed and every other filter of
+    the burst stepped exactly once; MMAE plug-ins, which do not step together, are stepped one by one, once."""
     eng = engine(tmp_path)
-    items = [o for _, o in stream(7) if o.robot == "r1" and o.component.startswith("c")]
-    now = 0.0
-    for k in range(0, 400, 40):
-        now = items[k + 39].t
-        eng.observe_many(items[k:k + 40], now)
+    items = [o for _, o in stream(7) if o.robot == "r1"]
+    per_round = len(NAMES)
+    for k in range(0, 12 * per_round, per_round):
+        eng.observe_many(items[k:k + per_round], items[k + per_round - 1].t)
     broken = eng.components[("r1", "c5")].plugin
-    real_step = type(broken).step
+    assert all(eng.components[("r1", n)].plugin is not None for n in NAMES)  # all diagnosed by now
+    real_step = QbfdPlugin.step
 
     def step(self, evidence, dt):
         if self is broken:
             raise FloatingPointError("boom")
         return real_step(self, evidence, dt)
 
-    monkeypatch.setattr(type(broken), "step", step)
-    monkeypatch.setattr(QbfdPlugin, "step_many", classmethod(lambda cls, plugins, ev, dts: [p.step(e, d) for p, e, d in zip(plugins, ev, dts)]))
-    burst = [o for o in items[400:480]]
+    monkeypatch.setattr(QbfdPlugin, "step", step)
+    monkeypatch.setattr(QbfdPlugin, "steps_together", classmethod(lambda cls: True))  # still batched
+    from qbfd.diagnoser.plugins import qbfd as qbfd_module
+
+    real_step_filters = qbfd_module.step_filters
+    batched: list[int] = []
+
+    def step_filters(filters, evidence, slices):
+        batched.append(len(filters))
+        if broken.filter in filters:  # as the real one does with a row it cannot bin: raises, none stepped
+            raise FloatingPointError("boom")
+        return real_step_filters(filters, evidence, slices)
+
+    monkeypatch.setattr(qbfd_module, "step_filters", step_filters)
+    mmae_steps: list[object] = []
+    mmae = type(eng.components[("r1", "kf0")].plugin)
+    real_mmae = mmae.step
+    monkeypatch.setattr(mmae, "step", lambda self, e, dt: (mmae_steps.append(self), real_mmae(self, e, dt))[1])
+    # one observation of each component (the latest of the next stretch): one step each
+    burst = list({o.component: o for o in items[12 * per_round:14 * per_round]}.values())
+    filters = {n: eng.components[("r1", n)].plugin.filter for n in NAMES if n.startswith("c")}
+    before = {n: f.steps for n, f in filters.items()}
     results = eng.observe_many(burst, burst[-1].t)
     by_name = {o.component: r for o, r in zip(burst, results) if r is not None}
     assert by_name["c5"].level == "ERROR" and "plug-in qbfd failed: FloatingPointError: boom" in by_name["c5"].message
     assert all("failed" not in r.message for n, r in by_name.items() if n != "c5")
     assert eng.components[("r1", "c5")].counters.plugin_errors >= 1
+    stepped = {n for n in filters if n in by_name}
+    assert {n: filters[n].steps - before[n] for n in stepped - {"c5"}} == {n: 1 for n in stepped - {"c5"}}
+    kf = [eng.components[("r1", n)].plugin for n in ("kf0", "kf1") if n in by_name]
+    assert kf and sorted(map(id, mmae_steps)) == sorted(map(id, kf))
+    assert batched and max(batched) >= 20  # the QBFD rows were handed over together first
 
 
 def test_an_observation_that_raises_in_a_burst_loses_none_of_the_others(tmp_path, monkeypatch):

@@ -75,17 +75,23 @@ class DiagnosisPlugin:
         raise NotImplementedError
 
     @classmethod
+    def steps_together(cls) -> bool:
+        """Whether :meth:`step_many` steps several plug-ins of this class at once; the engine then hands it
+        the burst's, else it steps each with :meth:`step`."""
+        return False
+
+    @classmethod
     def step_many(
         cls, plugins: "list[DiagnosisPlugin]", evidence: "list[Mapping[str, float] | None]", dts: list[float]
     ) -> "list[PluginEstimate]":
         """:meth:`step` of several plug-ins of this class, one evidence and ``dt`` each, in order.
 
-        The service steps a burst of observations with one call per class; a
-        method that can vectorise over components overrides this. An
-        exception means none of them stepped: the caller then steps each on
-        its own, so only a failing one is isolated.
+        For a method that can vectorise over components (and says so in
+        :meth:`steps_together`). All or none: when it raises, none of them
+        may have stepped, since the engine then steps each on its own so
+        that only a failing one is isolated.
         """
-        return [p.step(e, dt) for p, e, dt in zip(plugins, evidence, dts)]
+        raise NotImplementedError(f"plug-in {cls.name!r} steps one at a time")
 
     def slices(self, dt: float) -> float:
         """``dt`` seconds as a number of the model's time slices (never negative)."""

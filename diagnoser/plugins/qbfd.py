@@ -34,11 +34,16 @@ class QbfdPlugin(DiagnosisPlugin):
         return PluginEstimate(d.posterior, d.p_failure, d.detection, d.diagnosis)
 
     @classmethod
+    def steps_together(cls) -> bool:
+        # not a subclass with evidence of its own (qbfd_soft): its step is not the filter's
+        return cls.step is QbfdPlugin.step
+
+    @classmethod
     def step_many(
         cls, plugins: list[DiagnosisPlugin], evidence: list[Mapping[str, float] | None], dts: list[float]
     ) -> list[PluginEstimate]:
-        """The burst's filters stepped at once (:func:`diagnoser.dbn.step_filters`)."""
-        if cls.step is not QbfdPlugin.step:  # a subclass with evidence of its own (qbfd_soft): one by one
+        """The burst's filters stepped at once, all or none (:func:`diagnoser.dbn.step_filters`)."""
+        if not cls.steps_together():
             return super().step_many(plugins, evidence, dts)
         filters = [p.filter for p in plugins]  # type: ignore[attr-defined]
         slices = [p.slices(dt) for p, dt in zip(plugins, dts)]
