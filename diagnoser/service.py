@@ -79,8 +79,6 @@ SHUTDOWN_BACKSTOP = 0.5
 #: Seconds of each pass of the intake given to observations of new components, once the known ones are
 #: done: creating one costs 0.3 to 2 ms, and a hundred of them in a row held real estimates up to 0.2 s.
 NEWCOMERS_SECONDS = 0.01
-#: ... and with nothing else waiting, this long.
-NEWCOMERS_IDLE_SECONDS = 0.05
 #: Robot and fleet states follow a change of level at once, but never more than twice their cost, nor
 #: this long, after the last time (and every slice anyway).
 STATES_EVERY = 0.1
@@ -743,14 +741,13 @@ class DiagnoserService:
                     since = time.monotonic()
             if burst:
                 self._handle_burst(burst)
-            # the newcomers' lane: once something else waits, for at most NEWCOMERS_SECONDS a pass, then what
-            # arrived meanwhile; with nothing waiting, up to a few times that (the periodic step and the
-            # states need the loop too)
-            newcomers, start = self._newcomers, time.monotonic()
+            # the newcomers' lane, for at most NEWCOMERS_SECONDS a pass: then what arrived meanwhile. Not
+            # longer when nothing seems to wait: while this thread holds the interpreter's lock, zenoh's
+            # cannot hand over what did arrive (50 ms then made real estimates p99 1.6 s late in a flood)
+            newcomers, until = self._newcomers, time.monotonic() + NEWCOMERS_SECONDS
             while newcomers:
                 self._handle_safely(*newcomers.popleft())
-                spent = time.monotonic() - start
-                if spent > NEWCOMERS_SECONDS and (queue or spent > NEWCOMERS_IDLE_SECONDS):
+                if time.monotonic() > until:
                     break
             if newcomers:
                 self._wake_set()  # the next ones in the next pass, after whatever came meanwhile
