@@ -230,6 +230,7 @@ def test_dot_robots_and_40000_character_names_are_refused_as_bad_keys(stack, rob
     assert all(huge not in s.components for _, _, s in states[-5:])
 
 
+@pytest.mark.alone  # its 1 s bound on real lags measured a neighbour's load too (1.003 s beside another test)
 def test_thousands_of_invented_names_keep_the_state_within_the_limit_and_are_forgotten(stack):
     """3,000 invented 64-character components: every robot state stays within MAX_MESSAGE_BYTES (counting the rest
     in omitted), the real components keep their estimates on time, no traceback floods the log, and FORGET_AFTER
