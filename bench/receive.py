@@ -31,11 +31,12 @@ wake-up per burst, a hand-over every ``YIELD_SECONDS`` of a backlog), each
 round every one of them in turn, against the same publisher:
 
 ``callback``     a Python callable: zenoh runs it on a thread of its own that
-                 takes each sample from a channel (what the diagnoser did)
+                 takes each sample from a channel
 ``direct``       ``handlers.Callback(..., indirect=False)``: the callable on
                  zenoh's network thread
 ``fifo-thread``  ``handlers.FifoChannel``: a thread blocks on ``recv`` and hands
-                 the loop what ``try_recv`` then finds, in one batch
+                 the loop what ``try_recv`` then finds, in one batch (what the
+                 diagnoser does)
 ``fifo-loop``    ``handlers.FifoChannel``: a thread blocks on ``recv`` for the first
                  sample only; the loop takes the others with ``try_recv`` until
                  the channel is empty, then the thread waits again
@@ -58,7 +59,14 @@ to x1.13 the ceiling, round by round ceilings overlapping, with or without
 ``direct`` cost x5 the CPU and a fifth of the ceiling with an idle loop,
 and holds zenoh's network thread while it waits for the GIL; ``fifo-loop``
 saved nothing, and would turn a loop that falls behind into network
-back-pressure instead of counted drops. So the diagnoser keeps its callback.
+back-pressure instead of counted drops. Here, where the loop's work comes
+from the messages themselves, the two are alike; but while the loop is busy
+with work of its own (taking in a flood of new names) a callback waits for
+the GIL at every sample, and ``fifo-thread`` once a batch: in the flood test
+(``tests/reliability/test_floods.py``, three runs each) real estimates came
+p99 0.04, 0.33 and 2.2 s late with the callback, 0.03, 0.04 and 1.04 s with
+``fifo-thread``, all else the same. So the diagnoser takes its observations
+as ``fifo-thread`` does.
 """
 
 from __future__ import annotations

@@ -1,15 +1,19 @@
 """The diagnoser service: zenoh around the pure :class:`~diagnoser.engine.DiagnosisEngine`.
 
-Zenoh delivers samples on its own threads. Their callbacks only append the
-raw bytes to a bounded deque and wake the event loop once per burst (one
-``call_soon_threadsafe`` per sample is the slowest hand-over measured on this
-machine; a zenoh FIFO channel that a thread drains in batches measured no
-cheaper, and no higher a ceiling, than these callbacks: ``python -m
-qbfd.bench.receive --handover``); when the deque is full, samples are dropped
-and counted, so memory stays bounded whatever the publishers do. All
+Zenoh hands observations to a FIFO channel; an intake thread of ours takes
+them from it a batch per hold of the interpreter's lock (a Python callback
+gives the lock up and waits for it again at every sample, and real
+observations then queued behind a flood while the loop was busy, see
+:meth:`DiagnoserService._take_observations`), appends the raw bytes to a
+bounded deque and wakes the event loop once per batch; other samples (agent
+tokens, robot states) come through callbacks that do the same. When the
+deque is full, samples are dropped and counted, so memory stays bounded
+whatever the publishers do. All
 decoding, filtering and publishing happens on the event loop; nothing on it
 blocks on the network (puts use congestion control DROP, queries are answered
-from zenoh's threads out of immutable snapshots).
+from zenoh's threads out of immutable snapshots). What concerns components
+seen fewer than :data:`PUBLISHER_AFTER` times (a flood of invented names) is
+put without a declared publisher (see :meth:`_established`).
 
 Published: ``qbfd/<robot>/<component>/estimate`` at the step that changes its
 level, detection, diagnosis or staleness or moves p_failure by more than
@@ -79,12 +83,20 @@ SHUTDOWN_BACKSTOP = 0.5
 #: Seconds of each pass of the intake given to observations of new components, once the known ones are
 #: done: creating one costs 0.3 to 2 ms, and a hundred of them in a row held real estimates up to 0.2 s.
 NEWCOMERS_SECONDS = 0.01
+#: ... and then rests this long while more wait: see _drain.
+NEWCOMERS_REST = 0.01
+#: Observations zenoh's channel holds for the intake thread; when it is full, zenoh's network thread waits.
+INTAKE_CHANNEL = 4096
+#: Observations the intake thread takes from that channel at most per hold of the interpreter's lock.
+INTAKE_BATCH = 256
 #: Robot and fleet states follow a change of level at once, but never more than twice their cost, nor
 #: this long, after the last time (and every slice anyway).
 STATES_EVERY = 0.1
 #: Keys with a declared publisher (a put through one costs 0.7 µs, a session put 3 µs); beyond, session
 #: puts: declaring one costs the more the more there are (60 µs at 2,000, 0.5 ms at 12,000 on this machine).
 MAX_PUBLISHERS = 2000
+#: ... declared for components observed this many times (see _established); the others' by session puts.
+PUBLISHER_AFTER = 3
 #: Observations of known components taken in, and their filters stepped, together (at most): a
 #: burst is what arrived since the last pass, so under light load it is one observation.
 BURST = 64
@@ -175,6 +187,9 @@ class DiagnoserService:
         self._queue: deque[tuple[str, Any, bytes]] = deque()
         #: observations of components not tracked yet, taken after the queue (see _drain)
         self._newcomers: deque[tuple[str, Any, bytes]] = deque()
+        #: robots with a component observed PUBLISHER_AFTER times: their state has a declared publisher
+        self._established_robots: set[str] = set()
+        self._newcomers_after = 0.0  # the newcomers' lane rests until then (monotonic)
         #: (robot, component) by observation key, for components the engine tracks only: parsed and validated
         #: once, not every observation; no larger than the engine's components (see _forget), so invented
         #: names, which the engine bounds, bound it too
@@ -231,6 +246,10 @@ class DiagnoserService:
             self.counters.dropped_queue_full += 1
             return
         self._queue.append((kind, key, payload))
+        self._wake_soon()
+
+    def _wake_soon(self) -> None:
+        """Zenoh's threads and the intake's: the loop woken once for whatever it finds then."""
         if not self._wake_pending and self._loop is not None:
             self._wake_pending = True
             try:
@@ -242,16 +261,52 @@ class DiagnoserService:
         if self._wake is not None:
             self._wake.set()
 
-    def _on_observation(self, sample: zenoh.Sample) -> None:
-        self._enqueue("obs", str(sample.key_expr), sample.payload.to_bytes())
+    def _take_observations(self, channel: Any) -> None:
+        """The observations' intake thread: what zenoh's channel holds, taken a batch per hold of the lock.
 
-    def _on_owned_observation(self, sample: zenoh.Sample) -> None:
-        """A shard's callback: observations of robots it does not own are counted and left, before the queue."""
-        key = str(sample.key_expr)
-        if not self.role.owns_key(key):
-            self.counters.not_owned += 1
-            return
-        self._enqueue("obs", key, sample.payload.to_bytes())
+        ``recv`` waits without the interpreter's lock; once a sample is there,
+        ``try_recv`` takes up to INTAKE_BATCH more without giving the lock
+        up. A Python callback instead gives it up and waits for it again at
+        every sample, up to a switch interval each while the loop is busy:
+        in three floods of new names real estimates came p99 0.04, 0.33 and
+        2.2 s late with one, 0.03, 0.04 and 1.04 s with this thread.
+        """
+        recv, try_recv = channel.recv, channel.try_recv
+        owns = None if self.role.everything else self.role.owns_key
+        while True:
+            try:
+                sample = recv()
+            except zenoh.ZError:  # undeclared: the service stops
+                return
+            batch = []
+            try:
+                while sample is not None:
+                    key = str(sample.key_expr)
+                    if owns is not None and not owns(key):
+                        # a shard's: robots it does not own are counted and left, before the queue
+                        self.counters.not_owned += 1
+                    else:
+                        batch.append(("obs", key, sample.payload.to_bytes()))
+                    if len(batch) >= INTAKE_BATCH:
+                        break
+                    sample = try_recv()
+            except zenoh.ZError:
+                pass
+            except Exception:  # never the end of the intake
+                self._errors("intake", "while taking in observations")
+            if batch:
+                self._enqueue_many(batch)
+
+    def _enqueue_many(self, batch: list[tuple[str, Any, bytes]]) -> None:
+        """:meth:`_enqueue` of a batch: what does not fit in the queue is dropped and counted."""
+        room = self._queue_limit - len(self._queue)
+        if room < len(batch):
+            self.counters.dropped_queue_full += len(batch) - max(0, room)
+            batch = batch[:max(0, room)]
+            if not batch:
+                return
+        self._queue.extend(batch)
+        self._wake_soon()
 
     def _on_robot_state(self, sample: zenoh.Sample) -> None:
         """A robot state another process published, for the fleet; deleted (its robot forgotten): empty."""
@@ -328,10 +383,12 @@ class DiagnoserService:
         return out
 
     # ---------------------------------------------------------- loop side
-    def _put(self, key: str, payload: bytes) -> None:
+    def _put(self, key: str, payload: bytes, established: bool = True) -> None:
+        """Put through the key's declared publisher, declared if ``established`` and there is room (see
+        _established: a component seen fewer than PUBLISHER_AFTER times goes by session puts)."""
         pub = self._publishers.get(key)
         if pub is None:
-            if len(self._publishers) >= MAX_PUBLISHERS:
+            if not established or len(self._publishers) >= MAX_PUBLISHERS:
                 self.session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP)
                 return
             # declared once per key and kept: a local call, no network round trip
@@ -357,10 +414,23 @@ class DiagnoserService:
             past = self._history[key] = EstimateHistory(self.settings.history)
         past.append(est)
         self._held.pop(key, None)
-        self._publish(key, payload)
+        established = self._established(est.robot, est.component)
+        if established:
+            self._established_robots.add(est.robot)
+        self._publish(key, payload, established)
         self.engine.published(est)
         self.counters.estimates_published += 1
         self._follow(est)
+
+    def _established(self, robot: str, component: str) -> bool:
+        """Whether a component may have a declared publisher (and its robot's state): observed
+        PUBLISHER_AFTER times. Each declared key is a resource in this session's and the router's key tree,
+        which zenoh walks for every sample on a key nobody declared: the publishers of the first 2,000 names
+        of a flood of invented ones (each seen once), and of their robots' states, had zenoh's receive
+        threads spend most of their time there, and real observations queued behind the flood in the
+        network for up to 2 s."""
+        comp = self.engine.components.get((robot, component))
+        return comp is not None and comp.counters.observations >= PUBLISHER_AFTER
 
     def _follow(self, est: Estimate) -> None:
         """The robot and fleet states follow the latest estimates, published or held back."""
@@ -374,10 +444,10 @@ class DiagnoserService:
             self._dirty_robots.add(est.robot)
         self._p_failures[ids] = est.p_failure
 
-    def _publish(self, key: str, payload: bytes) -> bool:
+    def _publish(self, key: str, payload: bytes, established: bool = True) -> bool:
         """Put one message; one that fails is counted and logged (rate-limited), never stops the others."""
         try:
-            self._put(key, payload)
+            self._put(key, payload, established)
             return True
         except Exception:
             self.counters.publish_errors += 1
@@ -425,7 +495,7 @@ class DiagnoserService:
                 self._errors("encode state", "state of %s not published", robot)
                 continue
             self._latest[key] = payload
-            self._publish(key, payload)
+            self._publish(key, payload, robot in self._established_robots)
         self._robot_states = {rs.robot: rs for rs in robot_states}
         if not self.role.everything:
             # forgotten, or its agent gone without a component: the fleet is recombined elsewhere, from what
@@ -504,6 +574,7 @@ class DiagnoserService:
             drop = [key, keys.hint_key(comp.robot, comp.name)]
             if comp.robot not in robots:
                 self._latest.pop(keys.state_key(comp.robot), None)
+                self._established_robots.discard(comp.robot)
                 drop.append(keys.state_key(comp.robot))
             for k in drop:
                 pub = self._publishers.pop(k, None)
@@ -744,14 +815,20 @@ class DiagnoserService:
             # the newcomers' lane, for at most NEWCOMERS_SECONDS a pass: then what arrived meanwhile. Not
             # longer when nothing seems to wait: while this thread holds the interpreter's lock, zenoh's
             # cannot hand over what did arrive (50 ms then made real estimates p99 1.6 s late in a flood)
-            newcomers, until = self._newcomers, time.monotonic() + NEWCOMERS_SECONDS
-            while newcomers:
-                self._handle_safely(*newcomers.popleft())
-                if time.monotonic() > until:
-                    break
-            if newcomers:
-                self._wake_set()  # the next ones in the next pass, after whatever came meanwhile
-                await asyncio.sleep(0)
+            newcomers, started = self._newcomers, time.monotonic()
+            if newcomers and started >= self._newcomers_after:
+                until = started + NEWCOMERS_SECONDS
+                while newcomers:
+                    self._handle_safely(*newcomers.popleft())
+                    if time.monotonic() > until:
+                        break
+                if newcomers:
+                    # then a rest as long: the loop leaves a core to zenoh's threads (and, on a small
+                    # host, to the router), so that real observations are not queued in the network
+                    # behind the flood that brought these
+                    self._newcomers_after = time.monotonic() + NEWCOMERS_REST
+                    assert self._loop is not None
+                    self._loop.call_later(NEWCOMERS_REST, self._wake_set)
             if self._dirty_states:
                 # at once, unless the last publication ended less than twice its own cost ago (at most
                 # STATES_EVERY s): a flood of new components changes levels in every burst, and each
@@ -876,7 +953,8 @@ class DiagnoserService:
 
     def _emit_hints(self, now: float, components: list[Any] | None = None) -> None:
         for hint in self.engine.hints(now, components):
-            self._publish(keys.hint_key(hint.robot, hint.component), encode(hint))
+            self._publish(keys.hint_key(hint.robot, hint.component), encode(hint),
+                          self._established(hint.robot, hint.component))
 
     def stop(self) -> None:
         if self._stop is not None and self._loop is not None:
@@ -892,8 +970,9 @@ class DiagnoserService:
         role = self.role
         self._declared = [s.info.declare_transport_events_listener(self._on_transport, history=True)]
         if not role.fleet_only:
-            on_sample = self._on_observation if role.everything else self._on_owned_observation
-            observations = subscribe_observations(s, on_sample, role.observations)
+            observations = subscribe_observations(s, zenoh.handlers.FifoChannel(INTAKE_CHANNEL), role.observations)
+            threading.Thread(target=self._take_observations, args=(observations.handler,),
+                             name="qbfd-intake", daemon=True).start()
             self._declared += [
                 observations.sample_miss_listener(self._on_miss),
                 observations,

@@ -52,8 +52,10 @@ class Session:
     def __init__(self, broken=()):
         self.broken = set(broken)
         self.puts: list[tuple[str, bytes]] = []
+        self.declared: set[str] = set()  # keys with a declared publisher
 
     def declare_publisher(self, key, **_options):
+        self.declared.add(key)
         return Publisher(self, key)
 
     def put(self, key, payload, **_options):
@@ -90,6 +92,26 @@ def test_a_failing_publication_stops_none_of_the_others_and_is_logged_rate_limit
     assert service.counters.publish_errors == 50
     assert decode_fleet_state(service._latest[keys.FLEET_KEY]).robots.keys() == {"r1", "r2"}
     assert 1 <= len([r for r in caplog.records if "publishing on" in r.getMessage()]) <= 3
+
+
+def test_names_seen_once_get_no_declared_publisher():
+    """A component observed fewer than PUBLISHER_AFTER times (all a flood of invented names ever is) is put
+    without a declared publisher, and so is the state of a robot with no other; from its PUBLISHER_AFTER-th
+    observation on, its estimates and its robot's state have declared publishers."""
+    session, clock = Session(), [1000.0]
+    service = service_with(session, clock, publish_change=0.0)
+    after = service_module.PUBLISHER_AFTER
+    estimate = keys.estimate_key("real", "a")
+    for i in range(50):
+        feed(service, "ghosts", f"ghost{i}", 0, clock[0])
+    for seq in range(after):
+        clock[0] += 1.0
+        feed(service, "real", "a", seq, clock[0])
+        assert (estimate in session.declared) == (seq + 1 >= after)
+    service._emit_states(clock[0])
+    assert set(session.declared) == {estimate, keys.state_key("real"), keys.FLEET_KEY}
+    put = session.keys_put()
+    assert keys.estimate_key("ghosts", "ghost7") in put and keys.state_key("ghosts") in put
 
 
 def test_a_failing_periodic_part_leaves_the_others_running(caplog):

@@ -199,7 +199,7 @@ def answer_lags(arrivals: dict[tuple[str, int], float], estimated: dict[tuple[st
 def test_a_hundred_thousand_invented_names_keep_real_estimates_on_time(tmp_path):
     """100,000 invented components, as fast as one client puts them, while a real agent's two components go on:
     CAP are taken in and the rest refused (counted), the real components' observations all reach an estimate
-    (within 1 s once the names are taken in), zenoh get answers
+    within 1 s (p99), meanwhile and once the names are taken in, zenoh get answers
     within 1 s, the RSS stays within what CAP components cost, and SIGTERM ends the diagnoser within 2 s."""
     config = tmp_path / "diagnoser.toml"
     # every step published (publish_change 0): what is timed is the intake, not the holding back of small changes
@@ -268,10 +268,10 @@ def test_a_hundred_thousand_invented_names_keep_real_estimates_on_time(tmp_path)
           f"{len(unanswered)}; get p50 {sorted(gets)[len(gets) // 2]:.3f} s max {max(gets):.3f} s; "
           f"RSS {rss_before:.0f} -> max {max(rss):.0f} MiB; SIGTERM {stopped:.2f} s")
     print(f"after the flood: real lags p50 {after[len(after) // 2]:.3f} s max {after[-1]:.3f} s over {len(after)}")
-    # while the names are taken in (about 15 s on this machine) the real observations wait behind them in zenoh's
-    # queue: p99 0.14 to 0.60 s in most runs alone on a quiet machine, but 1.08 s in one of seven (the issue asks
-    # for 1 s; see the closing note); never lost, and on time after
-    assert p99 < 2.0 and not unanswered
+    # while the names are taken in (about 20 s on this machine): p99 0.04 to 0.14 s alone on a quiet machine. It
+    # was 0.3 to 2.5 s while the diagnoser declared publishers for invented names, which zenoh's receive threads,
+    # here and in the router, then walked for every sample of the flood (see DiagnoserService._established)
+    assert p99 < 1.0 and not unanswered
     assert after and after[-1] < 1.0 and not unanswered_after
     assert max(gets) < 1.0
     # what CAP components cost, with room: about 13 KiB each was measured at 100,000
