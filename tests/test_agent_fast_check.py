@@ -447,6 +447,9 @@ def test_steady_component_is_published_no_more_often_with_fast_checks(router: Ro
     assert all(o.metrics.get("console_rate", 0) > 5 for o in counted["fast_on"])
 
 
+# alone: a bound of two fast periods (0.5 s) also measures a neighbour's load; beside another test in two
+# workers the agent once published 1.5 and 2.25 s apart
+@pytest.mark.alone
 @pytest.mark.parametrize("failure", ["spin", "block", "kill"])
 def test_failure_is_published_within_two_fast_periods(router: Router, cleanup, tmp_path, failure: str):
     """A real process that starts to spin, blocks in a futex, or is killed is published about two fast periods later, not max_interval."""
