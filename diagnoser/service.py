@@ -242,14 +242,18 @@ class DiagnoserService:
     # --------------------------------------------------------- zenoh side
     def _enqueue(self, kind: str, key: Any, payload: bytes) -> None:
         """Runs on zenoh's threads: only bounded append and a wake-up per burst."""
-        if len(self._queue) >= self._queue_limit:
-            self.counters.dropped_queue_full += 1
-            return
-        self._queue.append((kind, key, payload))
-        self._wake_soon()
+        self._enqueue_many([(kind, key, payload)])
 
-    def _wake_soon(self) -> None:
-        """Zenoh's threads and the intake's: the loop woken once for whatever it finds then."""
+    def _enqueue_many(self, batch: list[tuple[str, Any, bytes]]) -> None:
+        """Zenoh's threads and the intake's: what fits in the queue appended (the rest dropped and counted),
+        and the loop woken once for whatever it finds then."""
+        room = self._queue_limit - len(self._queue)
+        if room < len(batch):
+            self.counters.dropped_queue_full += len(batch) - max(0, room)
+            batch = batch[:max(0, room)]
+            if not batch:
+                return
+        self._queue.extend(batch)
         if not self._wake_pending and self._loop is not None:
             self._wake_pending = True
             try:
@@ -296,17 +300,6 @@ class DiagnoserService:
                 self._errors("intake", "while taking in observations")
             if batch:
                 self._enqueue_many(batch)
-
-    def _enqueue_many(self, batch: list[tuple[str, Any, bytes]]) -> None:
-        """:meth:`_enqueue` of a batch: what does not fit in the queue is dropped and counted."""
-        room = self._queue_limit - len(self._queue)
-        if room < len(batch):
-            self.counters.dropped_queue_full += len(batch) - max(0, room)
-            batch = batch[:max(0, room)]
-            if not batch:
-                return
-        self._queue.extend(batch)
-        self._wake_soon()
 
     def _on_robot_state(self, sample: zenoh.Sample) -> None:
         """A robot state another process published, for the fleet; deleted (its robot forgotten): empty."""
