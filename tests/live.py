@@ -127,16 +127,3 @@ def debian_tool(binary: str, package: str) -> str:
         return ensure_debian(package, (binary,))
     except WorkloadError as exc:
         raise AssertionError(str(exc)) from None
-    assert shutil.which("apt-get") and os.geteuid() == 0, (
-        f"this test needs Debian's {package}: run as root on Debian (apt-get install {package})"
-    )
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    lock = ["-o", "DPkg::Lock::Timeout=600"]  # other set-ups may be installing at the same time
-    subprocess.run(["apt-get", *lock, "update", "-q"], env=env, check=True, capture_output=True, timeout=900)
-    subprocess.run(
-        ["apt-get", *lock, "install", "-y", "-q", "--no-install-recommends", package],
-        env=env, check=True, capture_output=True, timeout=1800,
-    )
-    found = shutil.which(binary)
-    assert found, f"apt-get installed {package}, yet {binary} is not on PATH"
-    return found
