@@ -17,10 +17,10 @@ computing. Each file runs whole in one worker, so that its module fixtures
 the other in the same worker, never beside each other. Then it runs the
 tests marked ``alone`` in one process, with nothing beside them: each
 measures a latency against the issue's bound on this 2-core machine, and a
-neighbouring test's load would be measured with it (the real estimates of a
-flooded diagnoser: p99 0.14 to 0.6 s in most runs alone, 1.1 s beside
-another test; those of a robot given 3,000 invented components: max
-1.003 s beside another test against a 1 s bound).
+neighbouring test's load would be measured with it: the real estimates of a
+flooded diagnoser, those of a robot given 3,000 invented components, and
+the agent's publication within two fast periods each went over their
+bounds beside another test, never alone.
 """
 
 from __future__ import annotations
