@@ -48,7 +48,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import zenoh
 from zenoh.ext import AdvancedSubscriber, HistoryConfig, Miss, RecoveryConfig, declare_advanced_subscriber
@@ -98,10 +98,13 @@ MAX_PUBLISHERS = 2000
 #: ... declared for components observed this many times (see _established); the others' by session puts.
 PUBLISHER_AFTER = 3
 #: Observations of known components taken in, and their filters stepped, together (at most): a
-#: burst is what arrived since the last pass, so under light load it is one observation.
-BURST = 64
-#: The intake hands the loop over at least this often (s) while a backlog lasts.
-YIELD_SECONDS = 0.01
+#: burst is what arrived since the last pass, so under light load it is one observation. One costs
+#: 0.2 to 0.5 ms with the rest of the host busy (the soak): 64 held the loop 15 to 30 ms in one step.
+BURST = 16
+#: The intake, the tick and the states' heartbeat hand the loop over at least this often (s) while
+#: work lasts: the wait of a timer is the sum of the steps ready before it, and the soak's fleet
+#: (1,000 components at 1 Hz) made 10 ms steps add up to a lag p99 of 100 ms.
+YIELD_SECONDS = 0.005
 #: Seconds of recombination per publication of the states: robots beyond it wait for the next one.
 STATES_BUDGET = 0.02
 #: The interpreter's thread switch interval in the diagnoser process, s (Python's default is 0.005); in a
@@ -109,8 +112,8 @@ STATES_BUDGET = 0.02
 SWITCH_INTERVAL = 0.001
 #: Components the periodic step takes at a time; between two chunks the intake runs once the step has
 #: had YIELD_SECONDS: with very many components, one step over them all would hold real estimates back
-#: (a chunk costs 0.5 ms, and 20 ms when every one of them publishes, as a flood's do when they go stale).
-TICK_CHUNK = 100
+#: (100 cost 8 to 20 ms in the soak, where most estimates are held back for the tick to publish).
+TICK_CHUNK = 25
 #: At most this long undeclaring publishers when stopping; the session's close takes the rest.
 UNDECLARE_SECONDS = 0.3
 
@@ -448,8 +451,9 @@ class DiagnoserService:
                          key, self.counters.publish_errors)
             return False
 
-    def _emit_states(self, now: float) -> tuple[list[RobotState], FleetState | None]:
-        """Publish every robot's state and the fleet's; recombined only for robots whose components changed.
+    def _emit_states(self, now: float, every: bool = True) -> tuple[list[RobotState], FleetState | None]:
+        """Publish the states of the robots whose components changed, recombined, and the fleet's; with
+        ``every``, the other robots' states too, re-stamped (see :meth:`_restamp_states` for the tick's form).
 
         A shard publishes its own robots only, and the fleet only if its role says so.
         """
@@ -478,17 +482,12 @@ class DiagnoserService:
                 last = cached.get(robot)
                 if last is None:  # never computed yet: the next publication has it
                     continue
+                if not every:  # unchanged: the tick re-stamps it
+                    robot_states.append(last)
+                    continue
                 rs = last.model_copy(update={"t": t})
             robot_states.append(rs)
-            key = keys.state_key(robot)
-            try:
-                payload = encode(rs)
-            except ValueError:  # over the message limit: the engine bounds what it lists, so a bug; the others go on
-                self.counters.publish_errors += 1
-                self._errors("encode state", "state of %s not published", robot)
-                continue
-            self._latest[key] = payload
-            self._publish(key, payload, robot in self._established_robots)
+            self._publish_state(rs)
         self._robot_states = {rs.robot: rs for rs in robot_states}
         if not self.role.everything:
             # forgotten, or its agent gone without a component: the fleet is recombined elsewhere, from what
@@ -500,6 +499,40 @@ class DiagnoserService:
         self.states = (tuple(robot_states), fleet)  # one assignment: a reader sees the old pair or the new
         self._dirty_states = bool(left)
         return robot_states, fleet
+
+    def _publish_state(self, rs: RobotState) -> None:
+        key = keys.state_key(rs.robot)
+        try:
+            payload = encode(rs)
+        except ValueError:  # over the message limit: the engine bounds what it lists, so a bug; the others go on
+            self.counters.publish_errors += 1
+            self._errors("encode state", "state of %s not published", rs.robot)
+            return
+        self._latest[key] = payload
+        self._publish(key, payload, rs.robot in self._established_robots)
+
+    async def _restamp_states(self, skip: Iterable[str]) -> None:
+        """The tick's heartbeat of the robot states nothing changed (all but ``skip``): each re-stamped and
+        published, the intake running whenever this has had YIELD_SECONDS.
+
+        One costs 50 to 150 µs (a copy, its encoding and a put): 100 robots in one step held the loop
+        for up to 18 ms, beside the tick's other work in the same step.
+        """
+        skip = set(skip)
+        until = time.monotonic() + YIELD_SECONDS
+        for robot in list(self._robot_states):
+            if time.monotonic() > until:
+                await asyncio.sleep(0)
+                until = time.monotonic() + YIELD_SECONDS
+            # read again at each: the intake may have published states meanwhile (a new dict), or forgotten one
+            last = self._robot_states.get(robot)
+            if robot in skip or last is None:
+                continue
+            rs = last.model_copy(update={"t": self.clock() + self.engine.wall_offset})
+            self._robot_states[robot] = rs
+            self._publish_state(rs)
+        if self.states is not None:
+            self.states = (tuple(self._robot_states.values()), self.states[1])
 
     def _emit_fleet(self, robot_states: list[RobotState], now: float) -> FleetState:
         """Recombine and publish the fleet: from this process's robot states, and the others' as they published them."""
@@ -789,7 +822,7 @@ class DiagnoserService:
                             self.counters.dropped_queue_full += 1
                         continue
                     burst.append(item)
-                    if len(burst) < BURST and queue:
+                    if len(burst) < BURST and queue and time.monotonic() - since <= YIELD_SECONDS:
                         continue
                     self._handle_burst(burst)
                     burst = []
@@ -836,7 +869,7 @@ class DiagnoserService:
                         self._loop.call_later(due - now, self._states_due)
                     continue
                 try:
-                    self._emit_states(now)
+                    self._emit_states(now, every=False)  # the tick re-stamps the others
                 except Exception:  # recombination trouble must not stop the intake
                     self._errors("states", "while publishing robot and fleet states")
                 self._states_at = self.clock()
@@ -906,8 +939,13 @@ class DiagnoserService:
                 self._undeclare_some()
             # over every component, in chunks: the intake runs between them
             await self._tick_components(now)
+            await asyncio.sleep(0)
             try:
-                self._emit_states(now)
+                before = self._robot_states
+                self._emit_states(now, every=False)
+                await asyncio.sleep(0)
+                # then the others' heartbeat, in chunks too
+                await self._restamp_states(r for r, rs in self._robot_states.items() if before.get(r) is not rs)
             except Exception:
                 self._errors("states", "during the periodic step (states)")
             if now >= next_report:

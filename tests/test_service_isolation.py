@@ -148,15 +148,20 @@ def test_a_failing_periodic_part_leaves_the_others_running(caplog):
     assert 1 <= len([r for r in caplog.records if "(hints)" in r.getMessage()]) <= 3
 
 
-def test_robots_beyond_the_recombination_budget_wait_for_the_next_publication(monkeypatch):
-    """With no time for more than one robot per publication, the others keep their last state, re-stamped, and
-    are recombined by the following publications, one each, until none is left due."""
-    session = Session()
-    clock = [1000.0]
+def three_robots_published(session, clock):
+    """A service with robots r1, r2, r3 of one component each, their states published once."""
     service = service_with(session, clock)
     for robot in ("r1", "r2", "r3"):
         feed(service, robot, "c", 0, clock[0])
     service._emit_states(clock[0])
+    return service
+
+
+def test_robots_beyond_the_recombination_budget_wait_for_the_next_publication(monkeypatch):
+    """With no time for more than one robot per publication, the others keep their last state, re-stamped, and
+    are recombined by the following publications, one each, until none is left due."""
+    session, clock = Session(), [1000.0]
+    service = three_robots_published(session, clock)
     monkeypatch.setattr(service_module, "STATES_BUDGET", -1.0)  # spent before it starts: one robot each time
     asked = []
     original = service.engine.robot_state_of
@@ -190,6 +195,39 @@ def test_only_robots_whose_components_changed_are_recombined():
     assert asked == ["r2"]
     assert [s.robot for s in states] == ["r1", "r2", "r3"] and all(s.t == clock[0] for s in states)
     assert decode_robot_state(service._latest[keys.state_key("r1")]).t == clock[0]
+
+
+def test_the_intake_publishes_changed_robots_only_and_the_heartbeat_restamps_the_others(monkeypatch):
+    """A change in r2 between two ticks: the intake's publication puts r2's state and the fleet, not r1's or
+    r3's; the tick's heartbeat then re-stamps and puts r1 and r3 (handing the loop over between them when its
+    time is up), not r2 again, and every state the service answers with carries the heartbeat's time."""
+    session, clock = Session(), [1000.0]
+    service = three_robots_published(session, clock)
+    clock[0] += 0.5
+    feed(service, "r2", "c", 1, clock[0])
+    session.puts.clear()
+    before = service._robot_states
+    service._emit_states(clock[0], every=False)
+    assert session.keys_put() == {keys.state_key("r2"), keys.FLEET_KEY}
+    assert decode_robot_state(service._latest[keys.state_key("r1")]).t == 1000.0  # not re-stamped yet
+
+    fresh = [r for r, rs in service._robot_states.items() if before.get(r) is not rs]
+    assert fresh == ["r2"]
+    session.puts.clear()
+    clock[0] += 0.5
+    monkeypatch.setattr(service_module, "YIELD_SECONDS", -1.0)  # always spent: a hand-over before each robot
+    yields = []
+
+    async def sleep(_delay):
+        yields.append(_delay)
+
+    monkeypatch.setattr(service_module.asyncio, "sleep", sleep)
+    asyncio.run(service._restamp_states(fresh))
+    assert session.keys_put() == {keys.state_key("r1"), keys.state_key("r3")} and len(yields) == 3
+    for robot in ("r1", "r3"):
+        assert decode_robot_state(service._latest[keys.state_key(robot)]).t == clock[0]
+    assert [s.robot for s in service.states[0]] == ["r1", "r2", "r3"]
+    assert [s.t for s in service.states[0]] == [clock[0], 1000.5, clock[0]]
 
 
 def test_every_message_fits_with_thousands_of_long_names():
@@ -260,10 +298,10 @@ def test_a_burst_of_level_changes_publishes_costly_states_at_most_a_third_of_the
     emitted: list[float] = []
     real_emit = service._emit_states
 
-    def costly_emit(now):
+    def costly_emit(now, **kw):
         emitted.append(time.monotonic())
         time.sleep(0.02)  # what recombining and encoding a robot of thousands of components takes
-        return real_emit(now)
+        return real_emit(now, **kw)
 
     async def run(n):
         service._loop = asyncio.get_running_loop()
@@ -290,7 +328,7 @@ def test_a_burst_of_level_changes_publishes_costly_states_at_most_a_third_of_the
     burst, settled = asyncio.run(run(50))
     assert 1 <= len(emitted) <= burst / (3 * 0.02) + 2
     assert settled < 3 * 0.02 + 0.2
-    monkeypatch.setattr(service, "_emit_states", lambda now: emitted.append(time.monotonic()) or real_emit(now))
+    monkeypatch.setattr(service, "_emit_states", lambda now, **kw: emitted.append(time.monotonic()) or real_emit(now, **kw))
     emitted.clear()
     asyncio.run(run(20))
     assert len(emitted) >= 15  # cheap: nearly every change at once

@@ -83,8 +83,10 @@ class Heard:
 
 def test_ten_thousand_poison_samples_lose_nothing_valid_and_are_counted_by_reason(tmp_path):
     config = tmp_path / "diagnoser.toml"
-    # every step published (publish_change 0): each valid observation's own estimate is compared
-    config.write_text("[diagnoser]\nwarmup = 2.0\npublish_change = 0.0\n")
+    # every step published (publish_change 0): each valid observation's own estimate is compared. The
+    # warm-up ends at a count of samples, not at a time: the twins' observations of one instant may be
+    # taken in by two passes of the intake, a clock tick apart, and a time would end one twin's a sample early
+    config.write_text("[diagnoser]\nwarmup = 0.0\nwarmup_min_samples = 20\npublish_change = 0.0\n")
     address = f"127.0.0.1:{free_tcp_port()}"
     rng = random.Random(20261215)
     poison = poison_samples(rng, POISON)
