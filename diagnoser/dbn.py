@@ -52,12 +52,16 @@ def decide(model: CompiledModel, belief: np.ndarray) -> Decision:
     failure is decided as failure (default to alarm).
     """
     p_failure = float(1.0 - belief[0]) if belief.size else 1.0
-    p_failure = min(1.0, max(0.0, p_failure))
+    return _decision(model.states, belief.tolist(), min(1.0, max(0.0, p_failure)), int(np.argmax(belief)))
+
+
+def _decision(states: Sequence[str], posterior: Sequence[float], p_failure: float, most_likely: int) -> Decision:
+    """The decision rule of :func:`decide`, from what a batch computed already (see :func:`step_filters`)."""
     return Decision(
-        posterior={s: float(p) for s, p in zip(model.states, belief)},
+        posterior=dict(zip(states, posterior)),
         p_failure=p_failure,
         detection="failure" if p_failure >= 0.5 else "ok",
-        diagnosis=model.states[int(np.argmax(belief))],
+        diagnosis=states[most_likely],
     )
 
 
@@ -355,14 +359,7 @@ def _step_together(filters: list[QbfdFilter], evidence: list[Mapping[str, float]
         # a row of its own, not a view: a view would keep the whole batch alive
         f.belief = np.array(values)
         f.steps += 1
-        states = f.model.states
-        pf = p_failure[r]
-        decisions[rows[r]] = Decision(
-            posterior=dict(zip(states, values)),
-            p_failure=pf,
-            detection="failure" if pf >= 0.5 else "ok",
-            diagnosis=states[diagnosis[r]],
-        )
+        decisions[rows[r]] = _decision(f.model.states, values, p_failure[r], diagnosis[r])
 
 
 #: Largest joint likelihood table of a batched filter, in bytes (see BatchedQbfdFilter).

@@ -265,35 +265,46 @@ class DiagnosisEngine:
         goes on as in :meth:`observe`. A component seen a
         second time in the burst first has the steps gathered so far taken,
         so its observations apply in order. An observation whose handling
-        raises is None in the result and given to ``on_error`` (raised when
-        None); the others are not affected.
+        raises is None in the result and given to ``on_error``; the others
+        are not affected. Without ``on_error`` the first such error is
+        raised, once what was taken in before it has been stepped (no
+        observation is left counted and ordered but never stepped), and the
+        observations after it are not taken in.
         """
         out: list[Estimate | None] = [None] * len(observations)
         pending: list[tuple[int, _Due]] = []
         seen: set[tuple[str, str]] = set()
+        errors: list[Exception] = []
 
         def failed(i: int, exc: Exception) -> None:
-            if on_error is None:
-                raise exc
             out[i] = None
-            on_error(observations[i], exc)
+            if on_error is None:
+                errors.append(exc)
+            else:
+                on_error(observations[i], exc)
 
         for i, obs in enumerate(observations):
             key = (obs.robot, obs.component)
             if key in seen:
                 self._step_pending(pending, out, now, failed)
                 pending, seen = [], set()
+            if errors:
+                break
             seen.add(key)
             try:
                 due = self._prepare(obs, now)
             except Exception as exc:
                 failed(i, exc)
+                if errors:
+                    break
                 continue
             if isinstance(due, _Due):
                 pending.append((i, due))
             else:
                 out[i] = due
         self._step_pending(pending, out, now, failed)
+        if errors:
+            raise errors[0]
         return out
 
     def _step_pending(self, pending: list[tuple[int, _Due]], out: list[Estimate | None], now: float,

@@ -200,6 +200,30 @@ def test_an_observation_that_raises_in_a_burst_loses_none_of_the_others(tmp_path
         eng.observe_many([last.model_copy(update={"seq": last.seq + 1, "t": last.t + 1.0})], last.t + 1.0)
 
 
+def test_without_on_error_what_came_before_the_error_is_stepped_and_what_came_after_is_not_taken_in(
+        tmp_path, monkeypatch):
+    """A burst c1, c7, c2 (raises), c3 without on_error: the error is raised after c1 and c7 were stepped
+    (each filter one step further, its estimate the engine's latest), and c3 was not taken in at all."""
+    eng = engine(tmp_path)
+    items = [o for _, o in stream(8) if o.robot == "r2" and o.t < 1020.0]  # warmed up, before any failure
+    for k in range(0, len(items), 30):
+        eng.observe_many(items[k:k + 30], items[min(k + 29, len(items) - 1)].t)
+    monkeypatch.setattr(eng.components[("r2", "c2")].deriver, "derive",
+                        lambda now, evidence: (_ for _ in ()).throw(KeyError("bad")))
+    comps = {n: eng.components[("r2", n)] for n in ("c1", "c7", "c2", "c3")}
+    before = {n: (c.plugin.filter.steps, c.last_seq, c.counters.observations) for n, c in comps.items()}
+    now, latest = items[-1].t + 1.0, {o.component: o for o in items}
+    burst = [latest[n].model_copy(update={"seq": latest[n].seq + 1, "t": now}) for n in ("c1", "c7", "c2", "c3")]
+    with pytest.raises(KeyError):
+        eng.observe_many(burst, now)
+    for n in ("c1", "c7"):
+        steps, seq, _ = before[n]
+        assert (comps[n].plugin.filter.steps, comps[n].last_seq) == (steps + 1, seq + 1)
+        assert comps[n].estimate.obs_seq == seq + 1
+    assert (comps["c3"].plugin.filter.steps, comps["c3"].last_seq, comps["c3"].counters.observations) == before["c3"]
+    assert comps["c2"].plugin.filter.steps == before["c2"][0]
+
+
 def test_the_states_and_hints_the_engine_builds_unvalidated_are_what_validation_would_make(tmp_path):
     """Robot states, the fleet state and hints are built without validation: each one, over a stream with
     failures and stale spells, validates to an equal message and encodes to the same bytes."""
