@@ -48,7 +48,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable
 
 import zenoh
 from zenoh.ext import AdvancedSubscriber, HistoryConfig, Miss, RecoveryConfig, declare_advanced_subscriber
@@ -511,14 +511,14 @@ class DiagnoserService:
         self._latest[key] = payload
         self._publish(key, payload, rs.robot in self._established_robots)
 
-    async def _restamp_states(self, skip: Iterable[str]) -> None:
-        """The tick's heartbeat of the robot states nothing changed (all but ``skip``): each re-stamped and
-        published, the intake running whenever this has had YIELD_SECONDS.
+    async def _restamp_states(self, since: float) -> None:
+        """The tick's heartbeat of the robot states nothing changed: each stamped before ``since`` (wall
+        time; those recombined since carry a later stamp) re-stamped and published, the intake running
+        whenever this has had YIELD_SECONDS.
 
         One costs 50 to 150 µs (a copy, its encoding and a put): 100 robots in one step held the loop
         for up to 18 ms, beside the tick's other work in the same step.
         """
-        skip = set(skip)
         until = time.monotonic() + YIELD_SECONDS
         for robot in list(self._robot_states):
             if time.monotonic() > until:
@@ -526,7 +526,7 @@ class DiagnoserService:
                 until = time.monotonic() + YIELD_SECONDS
             # read again at each: the intake may have published states meanwhile (a new dict), or forgotten one
             last = self._robot_states.get(robot)
-            if robot in skip or last is None:
+            if last is None or last.t >= since:
                 continue
             rs = last.model_copy(update={"t": self.clock() + self.engine.wall_offset})
             self._robot_states[robot] = rs
@@ -941,11 +941,10 @@ class DiagnoserService:
             await self._tick_components(now)
             await asyncio.sleep(0)
             try:
-                before = self._robot_states
                 self._emit_states(now, every=False)
                 await asyncio.sleep(0)
                 # then the others' heartbeat, in chunks too
-                await self._restamp_states(r for r, rs in self._robot_states.items() if before.get(r) is not rs)
+                await self._restamp_states(now + self.engine.wall_offset)
             except Exception:
                 self._errors("states", "during the periodic step (states)")
             if now >= next_report:

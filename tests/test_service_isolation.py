@@ -214,6 +214,7 @@ def test_the_intake_publishes_changed_robots_only_and_the_heartbeat_restamps_the
     fresh = [r for r, rs in service._robot_states.items() if before.get(r) is not rs]
     assert fresh == ["r2"]
     session.puts.clear()
+    recombined_at = clock[0]
     clock[0] += 0.5
     monkeypatch.setattr(service_module, "YIELD_SECONDS", -1.0)  # always spent: a hand-over before each robot
     yields = []
@@ -222,7 +223,7 @@ def test_the_intake_publishes_changed_robots_only_and_the_heartbeat_restamps_the
         yields.append(_delay)
 
     monkeypatch.setattr(service_module.asyncio, "sleep", sleep)
-    asyncio.run(service._restamp_states(fresh))
+    asyncio.run(service._restamp_states(recombined_at))  # as the tick's own recombination at its time
     assert session.keys_put() == {keys.state_key("r1"), keys.state_key("r3")} and len(yields) == 3
     for robot in ("r1", "r3"):
         assert decode_robot_state(service._latest[keys.state_key(robot)]).t == clock[0]
