@@ -294,9 +294,7 @@ class DiagnosisEngine:
             try:
                 due = self._prepare(obs, now)
             except Exception as exc:
-                failed(i, exc)
-                if errors:
-                    break
+                failed(i, exc)  # without on_error: the check above ends the burst
                 continue
             if isinstance(due, _Due):
                 pending.append((i, due))
