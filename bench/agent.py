@@ -526,9 +526,13 @@ def profile_agent(pid: int, seconds: float, out: Path) -> dict[str, Any] | None:
     if spy is None or seconds <= 0:
         return None
     out.parent.mkdir(parents=True, exist_ok=True)
-    done = subprocess.run([spy, "record", "--pid", str(pid), "--duration", str(max(1, round(seconds))),
-                           "--rate", "500", "--format", "raw", "--nonblocking", "--output", str(out)],
-                          capture_output=True, text=True, timeout=seconds + 60)
+    try:
+        done = subprocess.run([spy, "record", "--pid", str(pid), "--duration", str(max(1, round(seconds))),
+                               "--rate", "500", "--format", "raw", "--nonblocking", "--output", str(out)],
+                              capture_output=True, text=True, timeout=seconds + 60)
+    except subprocess.TimeoutExpired:
+        # py-spy hung on the busy agent (seen at 100 processes): the profile is lost, never the measurements
+        return {"error": f"py-spy did not finish within {seconds + 60:.0f} s"}
     if done.returncode != 0 or not out.exists():
         return {"error": (done.stderr or done.stdout).strip()[-500:]}
     return {**summarise_profile(out.read_text()), "raw": str(out)}
