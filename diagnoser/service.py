@@ -190,6 +190,9 @@ class DiagnoserService:
         self._queue: deque[tuple[str, Any, bytes]] = deque()
         #: observations of components not tracked yet, taken after the queue (see _drain)
         self._newcomers: deque[tuple[str, Any, bytes]] = deque()
+        #: observations in the newcomers' lane by key: the later ones of such a key join them there, or a
+        #: component created from its first one would take its third before its second (out of order)
+        self._waiting: dict[str, int] = {}
         #: robots with a component observed PUBLISHER_AFTER times: their state has a declared publisher
         self._established_robots: set[str] = set()
         self._newcomers_after = 0.0  # the newcomers' lane rests until then (monotonic)
@@ -808,8 +811,9 @@ class DiagnoserService:
             while queue:
                 kind, key, payload = item = queue.popleft()
                 if kind == "obs":
-                    if self._new_component(key):
-                        if len(self.engine.components) >= self.settings.max_components:
+                    waiting = key in self._waiting
+                    if waiting or self._new_component(key):
+                        if not waiting and len(self.engine.components) >= self.settings.max_components:
                             # refused at once (counted as the engine counts it), not queued as a newcomer:
                             # the refusal costs microseconds, a pass of the newcomers' lane far more
                             self._handle_safely(kind, key, payload)
@@ -818,6 +822,7 @@ class DiagnoserService:
                         # invented names costs their creation, which must not delay real estimates
                         if len(self._newcomers) < self._queue_limit:
                             self._newcomers.append(item)
+                            self._waiting[key] = self._waiting.get(key, 0) + 1
                         else:
                             self.counters.dropped_queue_full += 1
                         continue
@@ -844,8 +849,13 @@ class DiagnoserService:
             newcomers, started = self._newcomers, time.monotonic()
             if newcomers and started >= self._newcomers_after:
                 until = started + NEWCOMERS_SECONDS
+                waiting = self._waiting
                 while newcomers:
-                    self._handle_safely(*newcomers.popleft())
+                    kind, key, payload = newcomers.popleft()
+                    left = waiting.pop(key) - 1
+                    if left:
+                        waiting[key] = left
+                    self._handle_safely(kind, key, payload)
                     if time.monotonic() > until:
                         break
                 if newcomers:

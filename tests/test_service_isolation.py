@@ -437,6 +437,44 @@ def test_observations_of_known_components_go_before_those_of_new_ones():
     assert len(service.engine.components) == 501
 
 
+def test_a_component_created_from_the_newcomers_lane_takes_its_observations_in_order(monkeypatch):
+    """Two observations of a new component wait in the newcomers' lane; a pass creates it from the first and rests;
+    a third arrives meanwhile: it waits behind the second (neither out of order nor a gap), not before it."""
+    monkeypatch.setattr(service_module, "NEWCOMERS_SECONDS", 0.0)  # one newcomer a pass
+    monkeypatch.setattr(service_module, "NEWCOMERS_REST", 1.0)  # then a rest the third arrives in
+    session = Session()
+    service = DiagnoserService(session, load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1}))
+
+    def put(seq):
+        obs = Observation(robot="r1", component="new", seq=seq, t=time.time(), interval=1.0, alive=True,
+                          metrics=NORMAL)
+        service._enqueue("obs", keys.obs_key("r1", "new"), encode(obs))
+
+    async def run():
+        service._loop = asyncio.get_running_loop()
+        service._wake, service._stop = asyncio.Event(), asyncio.Event()
+        task = asyncio.create_task(service._drain())
+        put(0)
+        put(1)
+        deadline = time.monotonic() + 10.0
+        while ("r1", "new") not in service.engine.components and time.monotonic() < deadline:
+            await asyncio.sleep(0.001)  # polled with the deadline
+        comp = service.engine.components[("r1", "new")]
+        assert comp.last_seq == 0 and len(service._newcomers) == 1  # the second waits out the rest
+        put(2)
+        while comp.last_seq != 2 and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        service._stop.set()
+        service._wake.set()
+        await task
+        return comp
+
+    comp = asyncio.run(run())
+    assert comp.last_seq == 2
+    assert comp.counters.out_of_order == 0 and comp.counters.seq_gaps == 0
+    assert not service._waiting and not service._newcomers
+
+
 def test_the_counter_line_warns_in_the_minute_a_trouble_count_grew_only(caplog):
     """An undecodable observation makes the next counter line a warning; the one after, with nothing new, is info."""
     session = Session()
