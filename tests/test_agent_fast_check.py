@@ -418,7 +418,11 @@ def test_agent_samples_at_once_after_a_check_and_never_within_a_period_of_a_samp
 
 
 def test_steady_component_is_published_no_more_often_with_fast_checks(router: Router, cleanup, tmp_path):
-    """Two agents watch one steady real process, fast checks on and off: over the same 20 s they publish as often."""
+    """Two agents watch one steady real process, fast checks on and off: over the same 20 s they publish as often.
+
+    Both sample at a fixed 2 s (min = max interval): the adaptive rate alone shortens an interval whenever the
+    process's noise crosses a floor (on a loaded host its involuntary switches do), each agent at its own times,
+    so with it the two counts differed by that noise; fixed, a publication more can only be a fast check's."""
     agents, processes, closers = cleanup
     log_path = tmp_path / "steady.log"
     steady = component("steady", log_path, processes)
@@ -428,9 +432,9 @@ def test_steady_component_is_published_no_more_often_with_fast_checks(router: Ro
         closers.append(arrivals[robot].close)
         agents.append(AgentProcess(
             router, "--robot", robot, "--watch", f"steady=pid:{steady.pid}", "--log", f"steady={log_path}",
-            "--fast-check", fast, "-v",
+            "--fast-check", fast, "--min-interval", "2", "--max-interval", "2", "-v",
         ))
-    # both at the slowest interval (2 s by default), then 20 s counted
+    # both sampling (at their one interval, 2 s), then 20 s counted
     for robot, observations in arrivals.items():
         observations.wait(lambda items: items and items[-1].interval > 1.9, f"{robot} at its slowest interval", 30)
     start = time.monotonic()
@@ -440,7 +444,9 @@ def test_steady_component_is_published_no_more_often_with_fast_checks(router: Ro
     intervals = {r: [round(o.interval, 2) for o in c] for r, c in counted.items()}
     print(f"steady, observations in 20 s: {intervals}")
     assert len(counted["fast_on"]) <= len(counted["fast_off"]) + 1, intervals
-    # the adaptive rate alone shortens an interval now and then (the component's noise): never a fast check
+    # a sample at once comes at a check (0.25 to 1.75 s after a sample), its follow-ups 0.25 s after it; a late
+    # loop only lengthens intervals
+    assert min(intervals["fast_on"]) > 1.5, intervals
     early = [line for line in agents[0].stderr if "sampled at once" in line]
     assert not early, early
     # and the fast checks did run: the console lines were counted between samples too
