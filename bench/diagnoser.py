@@ -14,7 +14,7 @@ observation). Per observation, median over rounds, in µs of CPU:
 ``filter step``         QbfdFilter.step of the compiled generic model (evidence dict)
 ``batched step``        BatchedQbfdFilter.step over all components at once, per component
 ``steps together``      dbn.step_filters over bursts of the service's BURST filters (evidence dicts)
-``decode + engine``     decode, then DiagnosisEngine.observe (plug-in step, estimate built and validated)
+``decode + engine``     decode, then DiagnosisEngine.observe (plug-in step and its result checked, estimate built)
 ``... in bursts``       the same through DiagnosisEngine.observe_many, BURST observations a call (the service's)
 ``+ encode estimate``   the above and msgpack encoding of the estimate to publish
 """

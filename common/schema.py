@@ -66,6 +66,7 @@ __all__ = [
     "decode_observation_fast",
     "decode_robot_state",
     "encode",
+    "estimate_of",
 ]
 
 SCHEMA_VERSION = 1
@@ -499,6 +500,33 @@ def _observation_of(wire: _WireObservation) -> Observation:
     _set(observation, "__pydantic_extra__", None)
     _set(observation, "__pydantic_private__", None)
     return observation
+
+
+_ESTIMATE_ORDER = tuple(Estimate.model_fields)  # the wire's order of keys: the model's
+_ESTIMATE_FIELDS = frozenset(_ESTIMATE_ORDER) - {"v"}
+
+
+def estimate_of(**fields: Any) -> Estimate:
+    """An :class:`Estimate` of fields its builder checked, not validated again: the diagnoser's own.
+
+    The engine builds every estimate from names validated when their
+    component was created, its own clock and levels, and a plug-in's result
+    it has checked itself (``check_plugin_estimate``). Validation cost 11 µs
+    an estimate and ``model_construct`` more (defaults resolved field by
+    field in Python); this sets the model's slots as :func:`_observation_of`
+    does. Every field but ``v`` must be given: a missing or unknown one is a
+    TypeError, never a message without it.
+    """
+    if fields.keys() != _ESTIMATE_FIELDS:
+        missing, unknown = _ESTIMATE_FIELDS - fields.keys(), fields.keys() - _ESTIMATE_FIELDS
+        raise TypeError(f"estimate_of: missing {sorted(missing)}, unknown {sorted(unknown)}")
+    fields["v"] = SCHEMA_VERSION
+    estimate = _new(Estimate)
+    _set(estimate, "__dict__", {name: fields[name] for name in _ESTIMATE_ORDER})
+    _set(estimate, "__pydantic_fields_set__", set(_ESTIMATE_FIELDS))  # as if validated: v not given
+    _set(estimate, "__pydantic_extra__", None)
+    _set(estimate, "__pydantic_private__", None)
+    return estimate
 
 
 def decode_observation_fast(data: bytes) -> Observation:

@@ -33,9 +33,9 @@ from typing import Callable, Iterable, Sequence
 from qbfd.common.evidence import EvidenceDeriver
 from qbfd.common.logs import worth_logging
 from qbfd.common.model import Baseline, WarmUp
-from qbfd.common.schema import MAX_MESSAGE_BYTES, Estimate, FleetState, Hint, Observation, RobotState
+from qbfd.common.schema import MAX_MESSAGE_BYTES, Estimate, FleetState, Hint, Observation, RobotState, estimate_of
 from qbfd.diagnoser.config import LoadedConfig, ResolvedRule
-from qbfd.diagnoser.plugins import DiagnosisPlugin, PluginEstimate, create
+from qbfd.diagnoser.plugins import DiagnosisPlugin, PluginEstimate, check_plugin_estimate, create
 from qbfd.diagnoser.recombination import LEVEL_RANK, ChildState, Gate, any_of, evaluate, expected_failed, worst
 
 log = logging.getLogger("qbfd.diagnoser")
@@ -678,9 +678,9 @@ class DiagnosisEngine:
     def _stepped(self, comp: Component, est: PluginEstimate, now: float, seq: int | None) -> Estimate:
         """The estimate of a component whose plug-in just returned ``est``."""
         try:
-            comp.last_plugin_estimate = est
+            comp.last_plugin_estimate = check_plugin_estimate(est)  # the estimate itself is not validated again
             comp.error = ""
-            estimate = self._estimate(comp, now, seq)  # validates what the plug-in returned
+            estimate = self._estimate(comp, now, seq)
         except Exception as exc:
             return self._failed(comp, exc, now, seq)
         return self._publish(comp, estimate)
@@ -739,7 +739,7 @@ class DiagnosisEngine:
         if comp.relearn is not None:
             note = f"learning a new baseline: {comp.relearn.samples} samples, {comp.relearn.left(now):.0f} s left"
             message = f"{message}; {note}" if message else note
-        return Estimate(
+        return estimate_of(
             robot=comp.robot,
             component=comp.name,
             t=now + self.wall_offset,
@@ -783,7 +783,7 @@ class DiagnosisEngine:
                 message = "warming up: the process is not running"
             else:
                 message = f"warming up: {comp.warm.samples} samples, {comp.warm.left(now):.0f} s left"
-        return Estimate(
+        return estimate_of(
             robot=comp.robot,
             component=comp.name,
             t=now + self.wall_offset,

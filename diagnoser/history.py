@@ -26,7 +26,7 @@ import threading
 
 import numpy as np
 
-from qbfd.common.schema import Estimate, encode
+from qbfd.common.schema import Estimate, encode, estimate_of
 
 _LEVELS = ("OK", "WARN", "ERROR", "STALE")
 _NO_SEQ = np.uint64(2**64 - 1)
@@ -135,7 +135,7 @@ class EstimateHistory:
             seq = None
         posterior = dict(zip(states, (float(p) for p in row["posterior"]))) if flags & _POSTERIOR and states else {}
         evidence_t = float(row["evidence_t"])
-        return Estimate.model_construct(
+        return estimate_of(
             robot=self._robot, component=self._component, t=float(row["t"]), plugin=self._plugin,
             posterior=posterior, p_failure=float(row["p_failure"]),
             detection="failure" if flags & _FAILURE else "ok", diagnosis=names[int(row["diagnosis"])],

@@ -11,7 +11,7 @@ import pytest
 from qbfd.common.compiled import CompiledModel
 from qbfd.common.errors import ConfigError
 from qbfd.diagnoser.dbn import TransitionPower
-from qbfd.diagnoser.plugins import available, create, plugin_class
+from qbfd.diagnoser.plugins import PluginEstimate, available, check_plugin_estimate, create, plugin_class
 
 MODEL = CompiledModel.from_dict(
     {
@@ -159,3 +159,49 @@ def test_batched_filter_with_elapsed_times_matches_single_filters():
     for f, x, v in zip(singles, slices, values[:, 0]):
         f.step(None if np.isnan(v) else {"rate": v}, x)
     np.testing.assert_allclose(batch.belief, np.array([f.belief for f in singles]), atol=1e-12)
+
+
+# ------------------------------------------------------------------ what a plug-in may return
+GOOD = PluginEstimate({"ok": 0.75, "stuck": 0.25}, 0.25, "ok", "ok")
+
+
+@pytest.mark.parametrize(
+    "bad, named",
+    [
+        (PluginEstimate({"ok": float("nan"), "stuck": 0.25}, 0.25, "ok", "ok"), "posterior['ok']"),
+        (PluginEstimate({"ok": 1.5, "stuck": -0.5}, 0.25, "ok", "ok"), "posterior['ok']"),
+        (PluginEstimate({"ok": 0.5, "stuck": 0.2}, 0.5, "failure", "stuck"), "sum to 0.7"),
+        (PluginEstimate({"ok": "high", "stuck": 0.25}, 0.25, "ok", "ok"), "is not a number"),
+        (PluginEstimate({"": 1.0}, 0.0, "ok", "ok"), "state '' is not a name"),
+        (PluginEstimate({"ok": 0.75, "stuck": 0.25}, float("nan"), "ok", "ok"), "p_failure: nan"),
+        (PluginEstimate({"ok": 0.75, "stuck": 0.25}, 2.0, "ok", "ok"), "p_failure: 2.0"),
+        (PluginEstimate({"ok": 0.75, "stuck": 0.25}, None, "ok", "ok"), "p_failure: None"),
+        (PluginEstimate({"ok": 0.75, "stuck": 0.25}, 0.25, "maybe", "ok"), "detection: 'maybe'"),
+        (PluginEstimate({"ok": 0.75, "stuck": 0.25}, 0.25, "ok", ""), "diagnosis: ''"),
+    ],
+)
+def test_what_a_plugin_returns_is_refused_naming_the_field_a_published_estimate_could_not_carry(bad, named):
+    with pytest.raises(ValueError) as refused:
+        check_plugin_estimate(bad)
+    assert named in str(refused.value)
+
+
+def test_a_plugin_estimate_that_may_be_published_passes_as_it_is_and_numpy_numbers_become_floats():
+    assert check_plugin_estimate(GOOD) is GOOD
+    assert check_plugin_estimate(PluginEstimate({}, 0.0, "ok", "ok")).posterior == {}  # no belief yet
+    within = PluginEstimate({"ok": 0.75 + 5e-7, "stuck": 0.25}, 0.25, "ok", "ok")  # the wire's tolerance
+    assert check_plugin_estimate(within) is within
+    numpy = check_plugin_estimate(
+        PluginEstimate({"ok": np.float32(0.75), "stuck": np.float64(0.25)}, np.float64(0.25), "ok", "ok")
+    )
+    assert numpy == GOOD
+    assert all(type(p) is float for p in (*numpy.posterior.values(), numpy.p_failure))
+
+
+def test_every_builtin_plugins_estimates_pass_the_check():
+    """The check refuses nothing the built-in plug-ins return, on a trace through each state's evidence."""
+    for name in available()[:4]:
+        plugin = create(name, MODEL)
+        for rate in (10.0, 0.0, 0.0, 50.0, 50.0, 10.0, None):
+            est = plugin.step(None if rate is None else {"rate": rate}, 1.0)
+            assert check_plugin_estimate(est) == est

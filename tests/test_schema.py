@@ -27,6 +27,7 @@ from qbfd.common.schema import (
     decode_observation_fast,
     decode_robot_state,
     encode,
+    estimate_of,
 )
 
 MODELS = {"obs": Observation, "estimate": Estimate, "state": RobotState, "fleet": FleetState}
@@ -332,6 +333,26 @@ def test_any_valid_observation_round_trips(message):
 def test_any_valid_estimate_round_trips(message):
     """Every estimate hypothesis can build decodes back to an equal one."""
     assert decode_estimate(encode(message)) == message
+
+
+@ROUND_TRIP
+@given(message=estimates)
+def test_an_estimate_built_without_validation_is_the_validated_one_byte_for_byte(message):
+    """estimate_of (the engine's estimates) of any valid estimate's fields, given in any order: equal to the
+    validated model, the same fields set, the same bytes on the wire."""
+    fields = {k: v for k, v in message.model_dump().items() if k != "v"}
+    built = estimate_of(**dict(reversed(list(fields.items()))))
+    validated = Estimate(**fields)
+    assert built == validated and built.model_fields_set == validated.model_fields_set
+    assert encode(built) == encode(validated)
+    assert decode_estimate(encode(built)) == validated
+
+
+def test_an_estimate_built_without_a_field_or_with_an_unknown_one_is_refused_by_name():
+    """Not a message with a default filled in quietly: every field is the builder's to give."""
+    fields = {k: v for k, v in estimate_dict().items() if k != "v"}  # evidence_t left to its default
+    with pytest.raises(TypeError, match=r"missing \['evidence_t'\], unknown \['colour'\]"):
+        estimate_of(**fields, colour="red")
 
 
 @ROUND_TRIP

@@ -16,7 +16,7 @@ from typing import Any, Mapping
 
 from qbfd.common.compiled import CompiledModel
 from qbfd.common.errors import ConfigError
-from qbfd.diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings
+from qbfd.diagnoser.plugins.base import DiagnosisPlugin, PluginEstimate, PluginSettings, check_plugin_estimate
 
 ENTRY_POINT_GROUP = "qbfd.plugins"
 
@@ -27,7 +27,9 @@ BUILTIN: dict[str, str] = {
     "mmae": "qbfd.diagnoser.plugins.mmae:MmaePlugin",
 }
 
-__all__ = ["DiagnosisPlugin", "PluginEstimate", "PluginSettings", "available", "create", "plugin_class"]
+__all__ = [
+    "DiagnosisPlugin", "PluginEstimate", "PluginSettings", "available", "check_plugin_estimate", "create", "plugin_class",
+]
 
 
 def available() -> list[str]:

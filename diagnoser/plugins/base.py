@@ -13,6 +13,7 @@ timing, staleness, error counting and isolation of a plug-in that raises.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar, Mapping
 
@@ -36,6 +37,53 @@ class PluginEstimate:
     p_failure: float
     detection: str
     diagnosis: str
+
+
+#: How far a posterior's probabilities may sum from 1 (the wire's Estimate allows as much).
+POSTERIOR_TOLERANCE = 1e-6
+
+
+def check_plugin_estimate(est: PluginEstimate) -> PluginEstimate:
+    """``est`` as a published estimate may carry it; ValueError naming the field that may not.
+
+    The engine's estimates are not validated again (see
+    ``qbfd.common.schema.estimate_of``): what a plug-in returns is the one
+    part of them nobody else checked, and a plug-in may be anybody's. Every
+    probability a float in [0, 1] (NaN is not), the posterior summing to 1,
+    its states and the diagnosis named, ``detection`` "ok" or "failure".
+    Numbers of another type (numpy's) come back as floats.
+    """
+    posterior = est.posterior
+    exact = True
+    for state, p in posterior.items():
+        if type(p) is not float:
+            exact = False
+            try:
+                p = float(p)
+            except (TypeError, ValueError):
+                raise ValueError(f"posterior[{state!r}]: {p!r} is not a number") from None
+        if not 0.0 <= p <= 1.0:  # False for NaN too
+            raise ValueError(f"posterior[{state!r}]: {p!r} is not a probability in [0, 1]")
+        if type(state) is not str or not state:
+            raise ValueError(f"posterior: state {state!r} is not a name")
+    if posterior:
+        total = math.fsum(float(p) for p in posterior.values())
+        if abs(total - 1.0) > POSTERIOR_TOLERANCE:
+            raise ValueError(f"posterior: probabilities sum to {total}, not 1 (tolerance {POSTERIOR_TOLERANCE})")
+    p_failure = est.p_failure
+    try:
+        p_failure = float(p_failure)
+    except (TypeError, ValueError):
+        raise ValueError(f"p_failure: {p_failure!r} is not a number") from None
+    if not 0.0 <= p_failure <= 1.0:
+        raise ValueError(f"p_failure: {p_failure!r} is not a probability in [0, 1]")
+    if est.detection not in ("ok", "failure"):
+        raise ValueError(f"detection: {est.detection!r} is neither 'ok' nor 'failure'")
+    if type(est.diagnosis) is not str or not est.diagnosis:
+        raise ValueError(f"diagnosis: {est.diagnosis!r} is not a name")
+    if exact and type(est.p_failure) is float:
+        return est
+    return PluginEstimate({s: float(p) for s, p in posterior.items()}, p_failure, est.detection, est.diagnosis)
 
 
 class PluginSettings(BaseModel):
