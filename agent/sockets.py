@@ -25,11 +25,11 @@ backend forked per connection holds no listener of its own). Metrics:
 Listing the descriptors costs a readlink each, so the inode set is taken
 again only when the number of descriptors changes or every
 :data:`_REFRESH_EVERY` samples. Listing the sockets costs far more: the
-kernel walks its whole socket hash to produce either listing (~0.6 ms per
-table on this machine, however few sockets there are), so one listing of a
-namespace serves every component in it sampled within
-:data:`TABLE_MAX_AGE` s (:class:`TcpTables`). Parsing is pure;
-:class:`SocketFiles` reads.
+kernel walks its whole socket hash to produce either listing (a netlink
+dump of both families about 1.3 ms of system time on this machine,
+however few sockets there are), so one listing of a namespace serves
+every component in it sampled within :data:`TABLE_MAX_AGE` s
+(:class:`TcpTables`). Parsing is pure; :class:`SocketFiles` reads.
 """
 
 from __future__ import annotations

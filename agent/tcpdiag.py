@@ -13,6 +13,14 @@ receive queue, inode), so it replaces the table wherever it works: for the
 agent's own namespace (a netlink socket sees only that one) on a Linux
 kernel with ``inet_diag`` (every distribution kernel since 2.6).
 
+A dump costs the kernel a walk of its whole established-socket hash
+(262,144 buckets on a 24 GiB host: about 1.3 ms of system time, however
+few sockets there are), and IPv4 and IPv6 share that hash. The request of
+``sock_diag``'s own version names one family, so both cost two walks; the
+older ``TCPDIAG_GETSOCK`` request dumps both families in one (the kernel
+reads it as ``AF_UNSPEC``), the same rows for half the time. It is asked
+first; a kernel that refuses it gets the two requests from then on.
+
 Parsing is pure (:func:`parse_dump`); :class:`TcpDiag` talks to the kernel.
 """
 
@@ -23,9 +31,10 @@ import socket
 import struct
 from dataclasses import dataclass
 
-__all__ = ["DiagRow", "DiagUnavailable", "TcpDiag", "dump_request", "parse_dump"]
+__all__ = ["DiagRow", "DiagUnavailable", "TcpDiag", "both_families_request", "dump_request", "parse_dump"]
 
 NETLINK_SOCK_DIAG = 4
+TCPDIAG_GETSOCK = 18  # the older request (struct inet_diag_req): both families in one dump
 SOCK_DIAG_BY_FAMILY = 20
 NLMSG_ERROR = 2
 NLMSG_DONE = 3
@@ -41,6 +50,8 @@ STATES = (1 << TCP_ESTABLISHED) | (1 << TCP_CLOSE_WAIT) | (1 << TCP_LISTEN)
 
 _NLMSGHDR = struct.Struct("=IHHII")  # len, type, flags, seq, pid
 _REQ = struct.Struct("=BBBBI")  # family, protocol, ext, pad, states; then a zeroed inet_diag_sockid (48 bytes)
+#: struct inet_diag_req: family, src_len, dst_len, ext; then the sockid (48 bytes), states and dbs (u32 each)
+_COMPAT_REQ = struct.Struct("=BBBB48xII")
 _MSG_HEAD = struct.Struct("=BBBB")  # family, state, timer, retrans
 _PORTS = struct.Struct(">HH")  # sport, dport (network order)
 _MSG_TAIL = struct.Struct("=IIIII")  # expires, rqueue, wqueue, uid, inode
@@ -52,6 +63,8 @@ _DATA_SEGS = struct.Struct("=II")  # data_segs_in, data_segs_out
 _LAST_TIMES_OFFSET = 8 + 9 * 4
 _DATA_SEGS_OFFSET = 152
 _INET_DIAG_MSG_SIZE = 72
+#: seconds a dump's answer may take (one takes about a millisecond)
+ANSWER_TIMEOUT = 2.0
 
 
 class DiagUnavailable(Exception):
@@ -108,6 +121,12 @@ def dump_request(family: int, seq: int = 1) -> bytes:
     return _NLMSGHDR.pack(_NLMSGHDR.size + len(body), SOCK_DIAG_BY_FAMILY, NLM_F_REQUEST | NLM_F_DUMP, seq, 0) + body
 
 
+def both_families_request(seq: int = 1) -> bytes:
+    """The older ``TCPDIAG_GETSOCK`` dump request: every TCP socket of both families in :data:`STATES`, one walk."""
+    body = _COMPAT_REQ.pack(socket.AF_UNSPEC, 0, 0, 1 << (INET_DIAG_INFO - 1), STATES, 0)
+    return _NLMSGHDR.pack(_NLMSGHDR.size + len(body), TCPDIAG_GETSOCK, NLM_F_REQUEST | NLM_F_DUMP, seq, 0) + body
+
+
 def parse_dump(data: bytes, rows: dict[int, DiagRow]) -> bool:
     """Add the sockets of one netlink datagram to ``rows`` (by inode); True when it ends the dump.
 
@@ -127,7 +146,8 @@ def parse_dump(data: bytes, rows: dict[int, DiagRow]) -> bool:
             (code,) = struct.unpack_from("=i", data, offset + _NLMSGHDR.size)
             raise DiagUnavailable(f"sock_diag answered {os.strerror(-code) if code < 0 else code}")
         body = offset + _NLMSGHDR.size
-        if kind == SOCK_DIAG_BY_FAMILY and length >= _NLMSGHDR.size + _INET_DIAG_MSG_SIZE:
+        # the answer to either request: the same inet_diag_msg, of the request's type
+        if kind in (SOCK_DIAG_BY_FAMILY, TCPDIAG_GETSOCK) and length >= _NLMSGHDR.size + _INET_DIAG_MSG_SIZE:
             _family, state, _timer, _retrans = _MSG_HEAD.unpack_from(data, body)
             local_port, _remote_port = _PORTS.unpack_from(data, body + 4)
             _expires, rqueue, _wqueue, _uid, inode = _MSG_TAIL.unpack_from(data, body + 52)
@@ -153,13 +173,40 @@ class TcpDiag:
     """A netlink sock_diag socket, kept open: :meth:`dump` lists the namespace's TCP sockets (IPv4 and IPv6)."""
 
     def __init__(self) -> None:
+        self._sock = self._open()
+        self._seq = 0
+        #: whether the one-walk request is answered (until a kernel refuses it)
+        self.both_at_once = True
+
+    @staticmethod
+    def _open() -> socket.socket:
         try:
-            self._sock = socket.socket(socket.AF_NETLINK, socket.SOCK_RAW | socket.SOCK_CLOEXEC, NETLINK_SOCK_DIAG)
+            sock = socket.socket(socket.AF_NETLINK, socket.SOCK_RAW | socket.SOCK_CLOEXEC, NETLINK_SOCK_DIAG)
         except (OSError, AttributeError) as exc:  # AttributeError: no AF_NETLINK (not Linux)
             raise DiagUnavailable(f"no netlink sock_diag socket: {exc}") from exc
-        self._seq = 0
+        # a request the kernel drops unanswered must not hold the agent's loop for good
+        sock.settimeout(ANSWER_TIMEOUT)
+        return sock
 
     def dump(self) -> dict[int, DiagRow]:
+        if self.both_at_once:
+            rows: dict[int, DiagRow] = {}
+            self._seq += 1
+            try:
+                self._sock.sendto(both_families_request(self._seq), (0, 0))
+                while not parse_dump(self._sock.recv(1 << 16), rows):
+                    pass
+                return rows
+            except (DiagUnavailable, OSError):
+                # refused (or unanswered): this kernel gets a request per family from now on, on a new
+                # socket, so that no late part of the old answer is read as part of a new one
+                self.both_at_once = False
+                self._sock.close()
+                self._sock = self._open()
+        return self.dump_by_family()
+
+    def dump_by_family(self) -> dict[int, DiagRow]:
+        """:meth:`dump` with ``sock_diag``'s own request, one per family (two walks of the hash)."""
         rows: dict[int, DiagRow] = {}
         for family in (socket.AF_INET, socket.AF_INET6):
             self._seq += 1

@@ -626,7 +626,7 @@ def main(argv: list[str] | None = None) -> int:
                 for n in counts:
                     print(f"measuring {n} processes for {args.seconds:g} s ...", file=sys.stderr, flush=True)
                     results[str(n)] = measure(n, args, endpoint, session, exporter_binary, workdir,
-                                              profile=n in (counts[0], counts[-1]))
+                                              profile=args.profile_seconds > 0 and n in (counts[0], counts[-1]))
         finally:
             procs.stop()
     profiles = {n: r.pop("profile") for n, r in results.items() if "profile" in r}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import socket
@@ -17,7 +18,7 @@ import pytest
 from qbfd.agent.procfs import Procfs
 from qbfd.agent.sampler import ProcessWatch
 from qbfd.agent.selector import Selector, resolve
-from qbfd.agent.tcpdiag import TCP_CLOSE_WAIT, TCP_ESTABLISHED, DiagRow
+from qbfd.agent.tcpdiag import TCP_CLOSE_WAIT, TCP_ESTABLISHED, DiagRow, TcpDiag
 from qbfd.agent.sockets import SocketFiles, SocketTotals, TcpTables, parse_socket_link, parse_tcp_table
 from qbfd.agent.threads import (
     SYSCALL_TABLES,
@@ -417,6 +418,96 @@ def test_answer_due_from_traffic_times_and_segment_counts():
     assert not row(8, 8, 5, 5).answer_due(before=row(900, 900, 4, 4))
     assert not row(8, 8, None, None).answer_due(before=row(900, 900, None, None))  # a kernel before 4.6: times only
     assert row(500, 500, 0, 0, state=TCP_CLOSE_WAIT).answer_due()  # the peer gave up waiting
+
+
+def _own_sockets():
+    """An IPv4 and (where the host has it) an IPv6 listener with a connection to each, in this process."""
+    opened = []
+    for family, host in ((socket.AF_INET, "127.0.0.1"), (socket.AF_INET6, "::1")):
+        try:
+            listener = socket.socket(family)
+            listener.bind((host, 0))
+        except OSError:
+            assert family == socket.AF_INET6  # IPv4 on loopback is always there
+            continue
+        listener.listen(4)
+        client = socket.create_connection(listener.getsockname()[:2], timeout=5)
+        served, _ = listener.accept()
+        client.sendall(b"request")
+        opened += [listener, client, served]
+    return opened
+
+
+def test_one_dump_of_both_families_lists_what_a_dump_of_each_does():
+    """The older request (one walk of the kernel's hash for IPv4 and IPv6) is answered here and gives this process's
+    sockets as sock_diag's request per family does: the same states, ports, queues and traffic counts."""
+    opened = _own_sockets()
+    diag = TcpDiag()
+    try:
+        inodes = {os.fstat(s.fileno()).st_ino for s in opened}
+        connections = len(opened) // 3
+        wait_for(lambda: sum(r.rx_queue == 7 for i, r in diag.dump_by_family().items() if i in inodes) == connections,
+                 what="each request to wait unread on its served socket")
+        both = {i: r for i, r in diag.dump().items() if i in inodes}
+        by_family = {i: r for i, r in diag.dump_by_family().items() if i in inodes}
+        assert diag.both_at_once  # this kernel answers the one-walk request
+        assert set(both) == inodes
+        # the times move on between the two dumps (ms since): the rest is the same
+        same = lambda r: (r.state, r.local_port, r.rx_queue, r.segs_in, r.segs_out)  # noqa: E731
+        assert {i: same(r) for i, r in both.items()} == {i: same(r) for i, r in by_family.items()}
+        assert sum(r.listening for r in both.values()) == connections
+        assert all(r.last_recv_ms is not None for r in both.values() if not r.listening)
+    finally:
+        diag.close()
+        for s in opened:
+            s.close()
+
+
+def test_a_kernel_that_refuses_the_one_walk_request_is_asked_per_family_from_then_on(monkeypatch):
+    """An error answer to the older request (here a real one: the kernel's to a request too short to read) makes
+    the dump fall back to a request per family, for good, with the same sockets."""
+    from qbfd.agent import tcpdiag
+
+    def too_short(seq=1):
+        header = tcpdiag._NLMSGHDR.pack(16 + 8, tcpdiag.TCPDIAG_GETSOCK, tcpdiag.NLM_F_REQUEST | tcpdiag.NLM_F_DUMP, seq, 0)
+        return header + bytes(8)
+
+    opened = _own_sockets()
+    diag = TcpDiag()
+    try:
+        inodes = {os.fstat(s.fileno()).st_ino for s in opened}
+        good = tcpdiag.both_families_request
+        monkeypatch.setattr(tcpdiag, "both_families_request", too_short)
+        rows = diag.dump()
+        assert not diag.both_at_once
+        assert inodes <= set(rows)
+        monkeypatch.setattr(tcpdiag, "both_families_request", good)
+        diag.dump()
+        assert not diag.both_at_once  # not asked again
+    finally:
+        diag.close()
+        for s in opened:
+            s.close()
+
+
+def test_a_request_the_kernel_drops_unanswered_holds_the_dump_for_the_timeout_only(monkeypatch):
+    """A request whose header claims more bytes than were sent is dropped without an answer: after ANSWER_TIMEOUT the
+    dump asks per family on a new socket and lists the sockets."""
+    from qbfd.agent import tcpdiag
+
+    monkeypatch.setattr(tcpdiag, "ANSWER_TIMEOUT", 0.2)
+    monkeypatch.setattr(tcpdiag, "both_families_request", lambda seq=1: tcpdiag.dump_request(socket.AF_INET, seq)[:24])
+    opened = _own_sockets()
+    diag = TcpDiag()
+    try:
+        started = time.monotonic()
+        rows = diag.dump()
+        assert time.monotonic() - started >= 0.2 and not diag.both_at_once
+        assert {os.fstat(s.fileno()).st_ino for s in opened} <= set(rows)
+    finally:
+        diag.close()
+        for s in opened:
+            s.close()
 
 
 def test_without_sock_diag_the_tables_give_everything_but_unanswered_requests(spawn):
