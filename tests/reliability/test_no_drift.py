@@ -69,8 +69,12 @@ def test_without_evidence_a_failure_stays_a_failure_and_a_returning_agent_needs_
                 os.killpg(first.pid, signal.SIGKILL)
                 first.wait()
                 killed = time.monotonic()
-            wait_for(lambda: set(got := latest(killed)) == {*COMPONENTS, GHOST} and all(e.stale for e in got.values()),
-                     10, "every component STALE", interval=0.1)
+            try:
+                wait_for(lambda: set(got := latest(killed)) == {*COMPONENTS, GHOST} and all(e.stale for e in got.values()),
+                         10, "every component STALE", interval=0.1)
+            except AssertionError as exc:  # say what each component last read
+                heard = {c: (e.level, e.message) for c, e in latest(killed).items()}
+                raise AssertionError(f"{exc}; heard since the kill: {heard}") from None
             evidenced = {c: [e for e in received.after(0, c) if not e.stale][-1] for c in (*COMPONENTS, GHOST)}
             # the watch window: the robot's state read every half second meanwhile
             watched_from = time.monotonic()
