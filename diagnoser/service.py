@@ -188,11 +188,14 @@ class DiagnoserService:
         self.engine.wall_offset = wall() - clock()
         self.counters = ServiceCounters()
         self._queue: deque[tuple[str, Any, bytes]] = deque()
-        #: observations of components not tracked yet, taken after the queue (see _drain)
-        self._newcomers: deque[tuple[str, Any, bytes]] = deque()
-        #: observations in the newcomers' lane by key: the later ones of such a key join them there, or a
-        #: component created from its first one would take its third before its second (out of order)
-        self._waiting: dict[str, int] = {}
+        #: the newcomers' lane: keys of components not tracked yet, in the order their first observation
+        #: came, taken after the queue (see _drain); their observations wait in _waiting
+        self._newcomers: deque[str] = deque()
+        #: the observations waiting in the lane, by key, in order: a key's are taken together (the first
+        #: creates the component), so none of them is left behind one that goes straight to the intake
+        #: after the component exists (that was its third taken before its second: out of order)
+        self._waiting: dict[str, list[tuple[str, Any, bytes]]] = {}
+        self._waiting_count = 0  # observations in _waiting, bounded by the queue's size
         #: robots with a component observed PUBLISHER_AFTER times: their state has a declared publisher
         self._established_robots: set[str] = set()
         self._newcomers_after = 0.0  # the newcomers' lane rests until then (monotonic)
@@ -811,18 +814,22 @@ class DiagnoserService:
             while queue:
                 kind, key, payload = item = queue.popleft()
                 if kind == "obs":
-                    waiting = key in self._waiting
-                    if waiting or self._new_component(key):
-                        if not waiting and len(self.engine.components) >= self.settings.max_components:
+                    waiting = self._waiting.get(key)
+                    if waiting is not None or self._new_component(key):
+                        if waiting is None and len(self.engine.components) >= self.settings.max_components:
                             # refused at once (counted as the engine counts it), not queued as a newcomer:
                             # the refusal costs microseconds, a pass of the newcomers' lane far more
                             self._handle_safely(kind, key, payload)
                             continue
                         # a component seen for the first time waits behind the known ones: a burst of
                         # invented names costs their creation, which must not delay real estimates
-                        if len(self._newcomers) < self._queue_limit:
-                            self._newcomers.append(item)
-                            self._waiting[key] = self._waiting.get(key, 0) + 1
+                        if self._waiting_count < self._queue_limit:
+                            if waiting is None:
+                                self._waiting[key] = [item]
+                                self._newcomers.append(key)
+                            else:
+                                waiting.append(item)
+                            self._waiting_count += 1
                         else:
                             self.counters.dropped_queue_full += 1
                         continue
@@ -851,11 +858,10 @@ class DiagnoserService:
                 until = started + NEWCOMERS_SECONDS
                 waiting = self._waiting
                 while newcomers:
-                    kind, key, payload = newcomers.popleft()
-                    left = waiting.pop(key) - 1
-                    if left:
-                        waiting[key] = left
-                    self._handle_safely(kind, key, payload)
+                    items = waiting.pop(newcomers.popleft())
+                    self._waiting_count -= len(items)
+                    for item in items:  # the first creates the component, the others follow it in order
+                        self._handle_safely(*item)
                     if time.monotonic() > until:
                         break
                 if newcomers:

@@ -438,41 +438,45 @@ def test_observations_of_known_components_go_before_those_of_new_ones():
 
 
 def test_a_component_created_from_the_newcomers_lane_takes_its_observations_in_order(monkeypatch):
-    """Two observations of a new component wait in the newcomers' lane; a pass creates it from the first and rests;
-    a third arrives meanwhile: it waits behind the second (neither out of order nor a gap), not before it."""
+    """Two observations of a new component wait in the newcomers' lane, another new one's between them; the pass
+    that creates the first component takes both of its observations, then rests with the other waiting; the first
+    one's third goes straight to the intake: applied after its second (neither out of order nor a gap), and not
+    held behind the newcomer still waiting."""
     monkeypatch.setattr(service_module, "NEWCOMERS_SECONDS", 0.0)  # one newcomer a pass
-    monkeypatch.setattr(service_module, "NEWCOMERS_REST", 1.0)  # then a rest the third arrives in
+    monkeypatch.setattr(service_module, "NEWCOMERS_REST", 5.0)  # then a rest the third arrives in
     session = Session()
     service = DiagnoserService(session, load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1}))
 
-    def put(seq):
-        obs = Observation(robot="r1", component="new", seq=seq, t=time.time(), interval=1.0, alive=True,
+    def put(component, seq):
+        obs = Observation(robot="r1", component=component, seq=seq, t=time.time(), interval=1.0, alive=True,
                           metrics=NORMAL)
-        service._enqueue("obs", keys.obs_key("r1", "new"), encode(obs))
+        service._enqueue("obs", keys.obs_key("r1", component), encode(obs))
 
     async def run():
         service._loop = asyncio.get_running_loop()
         service._wake, service._stop = asyncio.Event(), asyncio.Event()
         task = asyncio.create_task(service._drain())
-        put(0)
-        put(1)
+        put("new", 0)
+        put("other", 0)
+        put("new", 1)
         deadline = time.monotonic() + 10.0
         while ("r1", "new") not in service.engine.components and time.monotonic() < deadline:
             await asyncio.sleep(0.001)  # polled with the deadline
         comp = service.engine.components[("r1", "new")]
-        assert comp.last_seq == 0 and len(service._newcomers) == 1  # the second waits out the rest
-        put(2)
+        assert comp.last_seq == 1 and list(service._newcomers) == [keys.obs_key("r1", "other")]
+        put("new", 2)
         while comp.last_seq != 2 and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)
+            await asyncio.sleep(0.001)
+        still_waiting = ("r1", "other") not in service.engine.components
         service._stop.set()
         service._wake.set()
         await task
-        return comp
+        return comp, still_waiting
 
-    comp = asyncio.run(run())
-    assert comp.last_seq == 2
+    comp, still_waiting = asyncio.run(run())
+    assert comp.last_seq == 2 and still_waiting
     assert comp.counters.out_of_order == 0 and comp.counters.seq_gaps == 0
-    assert not service._waiting and not service._newcomers
+    assert service._waiting_count == 1 and list(service._waiting) == [keys.obs_key("r1", "other")]
 
 
 def test_the_counter_line_warns_in_the_minute_a_trouble_count_grew_only(caplog):
