@@ -511,10 +511,10 @@ def estimate_of(**fields: Any) -> Estimate:
 
     The engine builds every estimate from names validated when their
     component was created, its own clock and levels, and a plug-in's result
-    it has checked itself (``check_plugin_estimate``). Validation cost 11 µs
-    an estimate and ``model_construct`` more (defaults resolved field by
-    field in Python); this sets the model's slots as :func:`_observation_of`
-    does. Every field but ``v`` must be given: a missing or unknown one is a
+    it has checked itself (``check_plugin_estimate``). Validation cost 11
+    to 17 µs an estimate here and ``model_construct`` more (defaults
+    resolved field by field in Python); this sets the model's slots as
+    :func:`_observation_of` does. Every field but ``v`` must be given: a missing or unknown one is a
     TypeError, never a message without it.
     """
     if fields.keys() != _ESTIMATE_FIELDS:

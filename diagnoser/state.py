@@ -57,7 +57,7 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import msgpack
 import numpy as np
@@ -68,7 +68,7 @@ from qbfd.common.compiled import CompiledModel
 from qbfd.common.errors import QbfdError
 from qbfd.common.model import Baseline, LoadedModel, WarmUp
 from qbfd.common.schema import Estimate
-from qbfd.diagnoser.plugins import PluginEstimate, create
+from qbfd.diagnoser.plugins import PluginEstimate, check_plugin_estimate, create
 
 if TYPE_CHECKING:
     from qbfd.diagnoser.engine import Component, DiagnosisEngine
@@ -98,7 +98,9 @@ def default_state_dir() -> Path:
 
 
 # ------------------------------------------------------------------ format
-Seconds = float
+#: an age or interval: what the engine counts with must be a number (an infinite interval would make a
+#: component never stale, an infinite age its evidence time -inf on the wire)
+Age = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
 
 class _Strict(BaseModel):
@@ -112,7 +114,7 @@ def _finite(value: float) -> float:
 
 
 class WarmUpState(_Strict):
-    elapsed: Seconds | None = Field(default=None, ge=0)
+    elapsed: Age | None = None
     samples: dict[str, bytes] = Field(default_factory=dict)
 
     @field_validator("samples")
@@ -140,13 +142,14 @@ class ComponentState(_Strict):
     plugin_settings: dict[str, Any] = Field(default_factory=dict)
     model_source: str
     model_digest: str
-    last_seq: int | None = None
-    last_source_t: float = 0.0
+    #: what an observation's seq can be: it goes on the wire as the estimate's obs_seq
+    last_seq: int | None = Field(default=None, ge=0, le=2**64 - 1)
+    last_source_t: float = Field(default=0.0, allow_inf_nan=False)
     incarnation: int | None = None
-    intervals: list[float] = Field(default_factory=list, max_length=20)
-    evidence_age: Seconds | None = Field(default=None, ge=0)
-    step_age: Seconds = Field(default=0.0, ge=0)
-    adapt_age: Seconds = Field(default=0.0, ge=0)
+    intervals: list[Age] = Field(default_factory=list, max_length=20)
+    evidence_age: Age | None = None
+    step_age: Age = 0.0
+    adapt_age: Age = 0.0
     warmup: WarmUpState | None = None
     model: dict[str, Any] | None = None
     belief: dict[str, Any] | None = None
@@ -381,9 +384,10 @@ def _install(engine: DiagnosisEngine, comp: Component, s: ComponentState, now: f
     comp.plugin = plugin
     comp.deriver.use_model(model)
     if s.estimate is not None:
-        comp.last_plugin_estimate = PluginEstimate(
+        # checked as a plug-in's result is: the estimates built from it are not validated again
+        comp.last_plugin_estimate = check_plugin_estimate(PluginEstimate(
             dict(s.estimate.posterior), s.estimate.p_failure, s.estimate.detection, s.estimate.diagnosis
-        )
+        ))
     if s.adapted is not None and engine.settings.adapt_every > 0:
         comp.adapted = _baseline(s.adapted, engine.settings.adapt_window)
     same_rule = (

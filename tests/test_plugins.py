@@ -11,7 +11,7 @@ import pytest
 from qbfd.common.compiled import CompiledModel
 from qbfd.common.errors import ConfigError
 from qbfd.diagnoser.dbn import TransitionPower
-from qbfd.diagnoser.plugins import PluginEstimate, available, check_plugin_estimate, create, plugin_class
+from qbfd.diagnoser.plugins import BUILTIN, PluginEstimate, available, check_plugin_estimate, create, plugin_class
 
 MODEL = CompiledModel.from_dict(
     {
@@ -178,6 +178,11 @@ GOOD = PluginEstimate({"ok": 0.75, "stuck": 0.25}, 0.25, "ok", "ok")
         (PluginEstimate({"ok": 0.75, "stuck": 0.25}, None, "ok", "ok"), "p_failure: None"),
         (PluginEstimate({"ok": 0.75, "stuck": 0.25}, 0.25, "maybe", "ok"), "detection: 'maybe'"),
         (PluginEstimate({"ok": 0.75, "stuck": 0.25}, 0.25, "ok", ""), "diagnosis: ''"),
+        (PluginEstimate({"ok": True, "stuck": 0.0}, 0.0, "ok", "ok"), "posterior['ok']: True is not a number"),
+        (PluginEstimate({"ok": "1", "stuck": 0.0}, 0.0, "ok", "ok"), "posterior['ok']: '1' is not a number"),
+        (PluginEstimate({"ok": 1.0, "stuck": 0.0}, 10**400, "ok", "ok"), "p_failure: 1000"),
+        (PluginEstimate({"ok": 0.75, "stuck": 0.25}, 1.0 + 1e-3, "failure", "stuck"), "p_failure: 1.001"),
+        (PluginEstimate({"ok": 0.75, 3: 0.25}, 0.25, "ok", "ok"), "state 3 is not a name"),
     ],
 )
 def test_what_a_plugin_returns_is_refused_naming_the_field_a_published_estimate_could_not_carry(bad, named):
@@ -186,21 +191,27 @@ def test_what_a_plugin_returns_is_refused_naming_the_field_a_published_estimate_
     assert named in str(refused.value)
 
 
-def test_a_plugin_estimate_that_may_be_published_passes_as_it_is_and_numpy_numbers_become_floats():
-    assert check_plugin_estimate(GOOD) is GOOD
+def test_a_plugin_estimate_that_may_be_published_passes_copied_and_numpy_values_become_floats_and_strs():
+    checked = check_plugin_estimate(GOOD)
+    assert checked == GOOD and checked.posterior is not GOOD.posterior  # a plug-in may reuse its dict
     assert check_plugin_estimate(PluginEstimate({}, 0.0, "ok", "ok")).posterior == {}  # no belief yet
     within = PluginEstimate({"ok": 0.75 + 5e-7, "stuck": 0.25}, 0.25, "ok", "ok")  # the wire's tolerance
-    assert check_plugin_estimate(within) is within
+    assert check_plugin_estimate(within) == within
+    # a sum of failure probabilities one ulp above 1 is clamped, as the estimate always did
+    over = PluginEstimate({"ok": 0.0, "stuck": 1.0}, 1.0 + 2e-16, "failure", "stuck")
+    assert check_plugin_estimate(over).p_failure == 1.0
     numpy = check_plugin_estimate(
-        PluginEstimate({"ok": np.float32(0.75), "stuck": np.float64(0.25)}, np.float64(0.25), "ok", "ok")
+        PluginEstimate({np.str_("ok"): np.float32(0.75), "stuck": np.float64(0.25)}, np.float64(0.25),
+                       np.str_("ok"), np.str_("ok"))
     )
     assert numpy == GOOD
     assert all(type(p) is float for p in (*numpy.posterior.values(), numpy.p_failure))
+    assert all(type(n) is str for n in (*numpy.posterior, numpy.detection, numpy.diagnosis))
 
 
 def test_every_builtin_plugins_estimates_pass_the_check():
     """The check refuses nothing the built-in plug-ins return, on a trace through each state's evidence."""
-    for name in available()[:4]:
+    for name in BUILTIN:
         plugin = create(name, MODEL)
         for rate in (10.0, 0.0, 0.0, 50.0, 50.0, 10.0, None):
             est = plugin.step(None if rate is None else {"rate": rate}, 1.0)

@@ -150,6 +150,47 @@ def test_a_component_that_does_not_fit_starts_fresh_alone(tmp_path):
     assert restored == {"cam", "new"} and ("r1", "planner") not in fresh.components
 
 
+@pytest.mark.parametrize(
+    "posterior, named",
+    [
+        ({"ok": float("nan"), "deadlock": 1.0}, "posterior['ok']"),
+        ({"ok": 0.5, "deadlock": 0.2}, "sum to 0.7"),
+        ({"": 1.0}, "state '' is not a name"),
+    ],
+)
+def test_a_stored_estimate_a_plugin_could_not_return_starts_its_component_fresh_alone(tmp_path, caplog, posterior,
+                                                                                      named):
+    """The stored estimate is checked as a plug-in's result is (estimates built from it are not validated again):
+    one a plug-in could not return starts its component fresh, the others are restored."""
+    engine, t, _ = failing_engine()
+    data = msgpack.unpackb(saved(engine, t, tmp_path).read_bytes())
+    planner = next(c for c in data["components"] if c["component"] == "planner")
+    planner["estimate"]["posterior"] = posterior
+    path = tmp_path / state.FILE_NAME
+    path.write_bytes(msgpack.packb(data))
+    fresh = DiagnosisEngine(config())
+    restored = {e.component for e in state.restore(fresh, state.load(path), now=50.0, wall=WALL)}
+    assert restored == {"cam", "new"} and ("r1", "planner") not in fresh.components
+    assert any("r1/planner: state not restored" in r.getMessage() and named in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("last_seq", -5), ("evidence_age", float("inf")), ("step_age", float("nan")), ("intervals", [1.0, float("inf")]),
+     ("last_source_t", float("-inf"))],
+)
+def test_a_stored_sequence_number_or_age_no_observation_could_give_is_refused_naming_it(tmp_path, field, value):
+    """What goes on the wire from the state (the seq as obs_seq, ages as evidence times) or decides staleness (the
+    intervals) must be what an observation could have given: else the file is refused, the field named."""
+    engine, t, _ = failing_engine()
+    data = msgpack.unpackb(saved(engine, t, tmp_path).read_bytes())
+    data["components"][0][field] = value
+    path = tmp_path / "bad.state"
+    path.write_bytes(msgpack.packb(data))
+    with pytest.raises(state.StateError, match=rf"bad\.state: components\.0\.{field}"):
+        state.load(path)
+
+
 def test_a_changed_rule_keeps_the_old_model_while_the_new_one_learns(tmp_path):
     """Saved under qbfd, restored under qbfd_soft: the old plug-in goes on and a new baseline is learned beside it."""
     engine, t, seq = failing_engine()

@@ -14,6 +14,7 @@ timing, staleness, error counting and isolation of a plug-in that raises.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any, ClassVar, Mapping
 
@@ -44,46 +45,53 @@ POSTERIOR_TOLERANCE = 1e-6
 
 
 def check_plugin_estimate(est: PluginEstimate) -> PluginEstimate:
-    """``est`` as a published estimate may carry it; ValueError naming the field that may not.
+    """``est`` as a published estimate may carry it, copied; ValueError naming the field that may not.
 
     The engine's estimates are not validated again (see
     ``qbfd.common.schema.estimate_of``): what a plug-in returns is the one
     part of them nobody else checked, and a plug-in may be anybody's. Every
-    probability a float in [0, 1] (NaN is not), the posterior summing to 1,
-    its states and the diagnosis named, ``detection`` "ok" or "failure".
-    Numbers of another type (numpy's) come back as floats.
+    probability a real number in [0, 1] (not NaN, not a bool or a string),
+    the posterior summing to 1, its states and the diagnosis named,
+    ``detection`` "ok" or "failure". A p_failure off [0, 1] by round-off
+    (within :data:`POSTERIOR_TOLERANCE`) is clamped, as the estimate did
+    before. What comes back is plain floats and strs (numpy's become them),
+    in a posterior of its own: a plug-in that reuses its dict cannot change
+    an estimate already built from it.
     """
-    posterior = est.posterior
-    exact = True
-    for state, p in posterior.items():
-        if type(p) is not float:
-            exact = False
-            try:
-                p = float(p)
-            except (TypeError, ValueError):
-                raise ValueError(f"posterior[{state!r}]: {p!r} is not a number") from None
-        if not 0.0 <= p <= 1.0:  # False for NaN too
-            raise ValueError(f"posterior[{state!r}]: {p!r} is not a probability in [0, 1]")
-        if type(state) is not str or not state:
-            raise ValueError(f"posterior: state {state!r} is not a name")
+    posterior: dict[str, float] = {}
+    for state, p in est.posterior.items():
+        if type(state) is not str:
+            if not isinstance(state, str):
+                raise ValueError(f"posterior: state {state!r} is not a name")
+            state = str(state)
+        if not state:
+            raise ValueError("posterior: state '' is not a name")
+        posterior[state] = p if type(p) is float and 0.0 <= p <= 1.0 else _probability(f"posterior[{state!r}]", p)
     if posterior:
-        total = math.fsum(float(p) for p in posterior.values())
+        total = math.fsum(posterior.values())
         if abs(total - 1.0) > POSTERIOR_TOLERANCE:
             raise ValueError(f"posterior: probabilities sum to {total}, not 1 (tolerance {POSTERIOR_TOLERANCE})")
-    p_failure = est.p_failure
-    try:
-        p_failure = float(p_failure)
-    except (TypeError, ValueError):
-        raise ValueError(f"p_failure: {p_failure!r} is not a number") from None
-    if not 0.0 <= p_failure <= 1.0:
-        raise ValueError(f"p_failure: {p_failure!r} is not a probability in [0, 1]")
+    p_failure = _probability("p_failure", est.p_failure, slack=POSTERIOR_TOLERANCE)
     if est.detection not in ("ok", "failure"):
         raise ValueError(f"detection: {est.detection!r} is neither 'ok' nor 'failure'")
-    if type(est.diagnosis) is not str or not est.diagnosis:
+    if not isinstance(est.diagnosis, str) or not est.diagnosis:
         raise ValueError(f"diagnosis: {est.diagnosis!r} is not a name")
-    if exact and type(est.p_failure) is float:
-        return est
-    return PluginEstimate({s: float(p) for s, p in posterior.items()}, p_failure, est.detection, est.diagnosis)
+    return PluginEstimate(posterior, min(1.0, max(0.0, p_failure)), str(est.detection), str(est.diagnosis))
+
+
+def _probability(field: str, value: Any, slack: float = 0.0) -> float:
+    if type(value) is float:  # the usual case, without the costlier checks below
+        p = value
+    elif isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{field}: {value!r} is not a number")
+    else:
+        try:
+            p = float(value)
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(f"{field}: {value!r} is not a number") from None
+    if not -slack <= p <= 1.0 + slack:  # False for NaN too
+        raise ValueError(f"{field}: {value!r} is not a probability in [0, 1]")
+    return p
 
 
 class PluginSettings(BaseModel):
