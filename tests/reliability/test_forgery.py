@@ -223,8 +223,10 @@ def test_dot_robots_and_40000_character_names_are_refused_as_bad_keys(stack, rob
     """'.'/'..' robots and a 40,000-character component name are bad keys (counted); nothing of them is published."""
     bad_before = stack.refused("bad_key")
     huge = "c" * 40_000
-    forge(stack.session, "a", 0, time.time(), robot=robot, key=f"qbfd/{robot}/a/obs")
-    forge(stack.session, huge, 0, time.time(), key=f"qbfd/{ROBOT}/{huge}/obs")
+    # BLOCK: with DROP, a put can be lost on the way on a loaded host (seen in a full suite's run), and one that
+    # never arrives is never refused
+    forge(stack.session, "a", 0, time.time(), robot=robot, key=f"qbfd/{robot}/a/obs", every_one=True)
+    forge(stack.session, huge, 0, time.time(), key=f"qbfd/{ROBOT}/{huge}/obs", every_one=True)
     wait_for(lambda: stack.refused("bad_key") - bad_before >= 2, 10, "both refused as bad keys")
     _, _, states = stack.heard.snapshot()
     assert all(huge not in s.components for _, _, s in states[-5:])
