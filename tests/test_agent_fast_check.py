@@ -417,6 +417,9 @@ def test_agent_samples_at_once_after_a_check_and_never_within_a_period_of_a_samp
     assert intervals[2:] == pytest.approx([FAST, FAST])
 
 
+# alone: beside another test in two workers a fast check once fired on the steady process (a full suite run:
+# one sample at once and its two follow-ups), whose threads the loaded host held off the CPU; that is the load
+@pytest.mark.alone
 def test_steady_component_is_published_no_more_often_with_fast_checks(router: Router, cleanup, tmp_path):
     """Two agents watch one steady real process, fast checks on and off: over the same 20 s they publish as often.
 
@@ -443,11 +446,11 @@ def test_steady_component_is_published_no_more_often_with_fast_checks(router: Ro
     counted = {robot: [o for at, o in a.since(start) if at < end] for robot, a in arrivals.items()}
     intervals = {r: [round(o.interval, 2) for o in c] for r, c in counted.items()}
     print(f"steady, observations in 20 s: {intervals}")
-    assert len(counted["fast_on"]) <= len(counted["fast_off"]) + 1, intervals
+    early = [line for line in agents[0].stderr if "sampled at once" in line]  # each says what changed
+    assert len(counted["fast_on"]) <= len(counted["fast_off"]) + 1, (intervals, early)
     # a sample at once comes at a check (0.25 to 1.75 s after a sample), its follow-ups 0.25 s after it; a late
     # loop only lengthens intervals
-    assert min(intervals["fast_on"]) > 1.5, intervals
-    early = [line for line in agents[0].stderr if "sampled at once" in line]
+    assert min(intervals["fast_on"]) > 1.5, (intervals, early)
     assert not early, early
     # and the fast checks did run: the console lines were counted between samples too
     assert all(o.metrics.get("console_rate", 0) > 5 for o in counted["fast_on"])

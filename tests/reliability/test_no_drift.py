@@ -12,14 +12,16 @@ the components read what the new observations say.
 
 from __future__ import annotations
 
+import collections
 import os
 import signal
+import threading
 import time
 
 import pytest
 
 from qbfd.common.client import query
-from qbfd.common.schema import RobotState
+from qbfd.common.schema import Estimate, RobotState
 from tests.live import Received, client, qbfd_process, router, wait_for
 from tests.test_e2e import COMPONENTS, RECOVERY_BOUND, agent_args, inject
 
@@ -51,8 +53,10 @@ def test_without_evidence_a_failure_stays_a_failure_and_a_returning_agent_needs_
         "sim", "robot", "--robot", ROBOT, "--connect", endpoint, "--run-dir", str(run_dir)
     ), qbfd_process(
         "diagnoser", "--connect", endpoint, "--config", str(config), "--warmup", "4", "--stale-after", "3", "--no-state",
-        "--log-level", "WARNING",
-    ):
+        "--log-level", "INFO", capture=True,
+    ) as diagnoser:
+        said: collections.deque[str] = collections.deque(maxlen=40)  # its last lines, for a failure's message
+        threading.Thread(target=lambda: said.extend(diagnoser.stdout), daemon=True).start()
         sub = session.declare_subscriber(f"qbfd/{ROBOT}/*/estimate", received)
         agent = agent_args(ROBOT, endpoint, run_dir, extra=("--watch", f"{GHOST}=pid:99999999"))
         try:
@@ -72,9 +76,15 @@ def test_without_evidence_a_failure_stays_a_failure_and_a_returning_agent_needs_
             try:
                 wait_for(lambda: set(got := latest(killed)) == {*COMPONENTS, GHOST} and all(e.stale for e in got.values()),
                          10, "every component STALE", interval=0.1)
-            except AssertionError as exc:  # say what each component last read
+            except AssertionError as exc:  # what each component last read, what the diagnoser serves and said
                 heard = {c: (e.level, e.message) for c, e in latest(killed).items()}
-                raise AssertionError(f"{exc}; heard since the kill: {heard}") from None
+                try:
+                    served = {m.component: (m.level, m.message)
+                              for _, m in query(session, f"qbfd/{ROBOT}/*/estimate") if isinstance(m, Estimate)}
+                except Exception as failed:  # noqa: BLE001 (a message, not a test)
+                    served = f"query failed: {failed}"
+                raise AssertionError(f"{exc}; heard since the kill: {heard}; served now: {served}; the diagnoser "
+                                     f"(exit {diagnoser.poll()}) said last: {''.join(said)}") from None
             evidenced = {c: [e for e in received.after(0, c) if not e.stale][-1] for c in (*COMPONENTS, GHOST)}
             # the watch window: the robot's state read every half second meanwhile
             watched_from = time.monotonic()
