@@ -70,9 +70,14 @@ def test_without_evidence_a_failure_stays_a_failure_and_a_returning_agent_needs_
                 t1 = time.monotonic()
                 wait_for(lambda: (e := latest(t1).get(CRASHED)) and e.level == "ERROR" and e.diagnosis == "crash",
                          10, "the controller's crash diagnosed", interval=0.2)
+                # stamped before the kill: the diagnoser hears of it through the router within milliseconds and
+                # publishes every component STALE at once; nothing changes after that until the heartbeat
+                # (republish_every, 10 s: with the stamp taken 3 s late, all STALE was heard 7.2 s after it). A
+                # stamp taken after wait() on a loaded host came after that burst, and the wait below, bounded
+                # at 10 s, then raced the heartbeat (it heard nothing)
+                killed = time.monotonic()
                 os.killpg(first.pid, signal.SIGKILL)
                 first.wait()
-                killed = time.monotonic()
             try:
                 wait_for(lambda: set(got := latest(killed)) == {*COMPONENTS, GHOST} and all(e.stale for e in got.values()),
                          10, "every component STALE", interval=0.1)
