@@ -29,6 +29,7 @@ from __future__ import annotations
 import os
 import socket
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 
 __all__ = ["DiagRow", "DiagUnavailable", "TcpDiag", "both_families_request", "dump_request", "parse_dump"]
@@ -188,14 +189,18 @@ class TcpDiag:
         sock.settimeout(ANSWER_TIMEOUT)
         return sock
 
+    def _ask(self, request: Callable[[int], bytes], rows: dict[int, DiagRow]) -> None:
+        """Send one dump request (built for the next seq) and add its whole answer to ``rows``."""
+        self._seq += 1
+        self._sock.sendto(request(self._seq), (0, 0))
+        while not parse_dump(self._sock.recv(1 << 16), rows):
+            pass
+
     def dump(self) -> dict[int, DiagRow]:
         if self.both_at_once:
             rows: dict[int, DiagRow] = {}
-            self._seq += 1
             try:
-                self._sock.sendto(both_families_request(self._seq), (0, 0))
-                while not parse_dump(self._sock.recv(1 << 16), rows):
-                    pass
+                self._ask(both_families_request, rows)
                 return rows
             except (DiagUnavailable, OSError):
                 # refused (or unanswered): this kernel gets a request per family from now on, on a new
@@ -209,11 +214,8 @@ class TcpDiag:
         """:meth:`dump` with ``sock_diag``'s own request, one per family (two walks of the hash)."""
         rows: dict[int, DiagRow] = {}
         for family in (socket.AF_INET, socket.AF_INET6):
-            self._seq += 1
             try:
-                self._sock.sendto(dump_request(family, self._seq), (0, 0))
-                while not parse_dump(self._sock.recv(1 << 16), rows):
-                    pass
+                self._ask(lambda seq: dump_request(family, seq), rows)  # noqa: B023 (called at once)
             except DiagUnavailable:
                 if family == socket.AF_INET6:
                     continue  # IPv6 off in this kernel: IPv4 alone

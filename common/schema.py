@@ -494,12 +494,17 @@ def _observation_of(wire: _WireObservation) -> Observation:
         fields_set = set(_FIELDS_SET_WITHOUT_INCARNATION)
     else:
         fields_set = set(_FIELDS_SET)
-    observation = _new(Observation)
-    _set(observation, "__dict__", fields)
-    _set(observation, "__pydantic_fields_set__", fields_set)
-    _set(observation, "__pydantic_extra__", None)
-    _set(observation, "__pydantic_private__", None)
-    return observation
+    return _model_of(Observation, fields, fields_set)
+
+
+def _model_of(cls: type[_M], fields: dict[str, Any], fields_set: set[str]) -> _M:
+    """A ``cls`` holding ``fields`` (checked by the caller), its four pydantic slots set directly."""
+    model = _new(cls)
+    _set(model, "__dict__", fields)
+    _set(model, "__pydantic_fields_set__", fields_set)
+    _set(model, "__pydantic_extra__", None)
+    _set(model, "__pydantic_private__", None)
+    return model
 
 
 _ESTIMATE_ORDER = tuple(Estimate.model_fields)  # the wire's order of keys: the model's
@@ -514,19 +519,15 @@ def estimate_of(**fields: Any) -> Estimate:
     it has checked itself (``check_plugin_estimate``). Validation cost 11
     to 17 µs an estimate here and ``model_construct`` more (defaults
     resolved field by field in Python); this sets the model's slots as
-    :func:`_observation_of` does. Every field but ``v`` must be given: a missing or unknown one is a
-    TypeError, never a message without it.
+    :func:`_observation_of` does. Every field but ``v`` must be given: a
+    missing or unknown one is a TypeError, never a message without it.
     """
     if fields.keys() != _ESTIMATE_FIELDS:
         missing, unknown = _ESTIMATE_FIELDS - fields.keys(), fields.keys() - _ESTIMATE_FIELDS
         raise TypeError(f"estimate_of: missing {sorted(missing)}, unknown {sorted(unknown)}")
     fields["v"] = SCHEMA_VERSION
-    estimate = _new(Estimate)
-    _set(estimate, "__dict__", {name: fields[name] for name in _ESTIMATE_ORDER})
-    _set(estimate, "__pydantic_fields_set__", set(_ESTIMATE_FIELDS))  # as if validated: v not given
-    _set(estimate, "__pydantic_extra__", None)
-    _set(estimate, "__pydantic_private__", None)
-    return estimate
+    # keys in the model's order (the wire's); fields set as if validated, v not given
+    return _model_of(Estimate, {name: fields[name] for name in _ESTIMATE_ORDER}, set(_ESTIMATE_FIELDS))
 
 
 def decode_observation_fast(data: bytes) -> Observation:

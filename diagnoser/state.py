@@ -385,8 +385,8 @@ def _install(engine: DiagnosisEngine, comp: Component, s: ComponentState, now: f
     comp.deriver.use_model(model)
     if s.estimate is not None:
         # checked as a plug-in's result is: the estimates built from it are not validated again
-        comp.last_plugin_estimate = check_plugin_estimate(PluginEstimate(
-            dict(s.estimate.posterior), s.estimate.p_failure, s.estimate.detection, s.estimate.diagnosis
+        comp.last_plugin_estimate = check_plugin_estimate(PluginEstimate(  # which copies the posterior
+            s.estimate.posterior, s.estimate.p_failure, s.estimate.detection, s.estimate.diagnosis
         ))
     if s.adapted is not None and engine.settings.adapt_every > 0:
         comp.adapted = _baseline(s.adapted, engine.settings.adapt_window)

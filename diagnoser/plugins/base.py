@@ -66,12 +66,12 @@ def check_plugin_estimate(est: PluginEstimate) -> PluginEstimate:
             state = str(state)
         if not state:
             raise ValueError("posterior: state '' is not a name")
-        posterior[state] = p if type(p) is float and 0.0 <= p <= 1.0 else _probability(f"posterior[{state!r}]", p)
+        posterior[state] = _probability(state, p)
     if posterior:
         total = math.fsum(posterior.values())
         if abs(total - 1.0) > POSTERIOR_TOLERANCE:
             raise ValueError(f"posterior: probabilities sum to {total}, not 1 (tolerance {POSTERIOR_TOLERANCE})")
-    p_failure = _probability("p_failure", est.p_failure, slack=POSTERIOR_TOLERANCE)
+    p_failure = _probability(None, est.p_failure, slack=POSTERIOR_TOLERANCE)
     if est.detection not in ("ok", "failure"):
         raise ValueError(f"detection: {est.detection!r} is neither 'ok' nor 'failure'")
     if not isinstance(est.diagnosis, str) or not est.diagnosis:
@@ -79,19 +79,24 @@ def check_plugin_estimate(est: PluginEstimate) -> PluginEstimate:
     return PluginEstimate(posterior, min(1.0, max(0.0, p_failure)), str(est.detection), str(est.diagnosis))
 
 
-def _probability(field: str, value: Any, slack: float = 0.0) -> float:
+def _probability(state: str | None, value: Any, slack: float = 0.0) -> float:
+    """``value`` as the posterior's probability of ``state`` (None: p_failure), a float; ValueError naming it."""
     if type(value) is float:  # the usual case, without the costlier checks below
         p = value
     elif isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"{field}: {value!r} is not a number")
+        raise ValueError(f"{_field(state)}: {value!r} is not a number")
     else:
         try:
             p = float(value)
         except (TypeError, ValueError, OverflowError):
-            raise ValueError(f"{field}: {value!r} is not a number") from None
+            raise ValueError(f"{_field(state)}: {value!r} is not a number") from None
     if not -slack <= p <= 1.0 + slack:  # False for NaN too
-        raise ValueError(f"{field}: {value!r} is not a probability in [0, 1]")
+        raise ValueError(f"{_field(state)}: {value!r} is not a probability in [0, 1]")
     return p
+
+
+def _field(state: str | None) -> str:
+    return "p_failure" if state is None else f"posterior[{state!r}]"
 
 
 class PluginSettings(BaseModel):
