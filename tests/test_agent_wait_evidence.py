@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -420,8 +421,10 @@ def test_answer_due_from_traffic_times_and_segment_counts():
     assert row(500, 500, 0, 0, state=TCP_CLOSE_WAIT).answer_due()  # the peer gave up waiting
 
 
-def _own_sockets():
-    """An IPv4 and (where the host has it) an IPv6 listener with a connection to each, in this process."""
+@pytest.fixture
+def own_sockets() -> Iterator[set[int]]:
+    """The inodes of an IPv4 and (where the host has it) an IPv6 listener with a connection to each, in this
+    process, a request sent on each connection; closed after the test."""
     opened = []
     for family, host in ((socket.AF_INET, "127.0.0.1"), (socket.AF_INET6, "::1")):
         try:
@@ -435,35 +438,31 @@ def _own_sockets():
         served, _ = listener.accept()
         client.sendall(b"request")
         opened += [listener, client, served]
-    return opened
+    yield {os.fstat(s.fileno()).st_ino for s in opened}
+    for s in opened:
+        s.close()
 
 
-def test_one_dump_of_both_families_lists_what_a_dump_of_each_does():
+def test_one_dump_of_both_families_lists_what_a_dump_of_each_does(own_sockets):
     """The older request (one walk of the kernel's hash for IPv4 and IPv6) is answered here and gives this process's
     sockets as sock_diag's request per family does: the same states, ports, queues and traffic counts."""
-    opened = _own_sockets()
-    diag = TcpDiag()
-    try:
-        inodes = {os.fstat(s.fileno()).st_ino for s in opened}
-        connections = len(opened) // 3
+    inodes = own_sockets
+    connections = len(inodes) // 3
+    with contextlib.closing(TcpDiag()) as diag:
         wait_for(lambda: sum(r.rx_queue == 7 for i, r in diag.dump_by_family().items() if i in inodes) == connections,
                  what="each request to wait unread on its served socket")
         both = {i: r for i, r in diag.dump().items() if i in inodes}
         by_family = {i: r for i, r in diag.dump_by_family().items() if i in inodes}
         assert diag.both_at_once  # this kernel answers the one-walk request
-        assert set(both) == inodes
-        # the times move on between the two dumps (ms since): the rest is the same
-        same = lambda r: (r.state, r.local_port, r.rx_queue, r.segs_in, r.segs_out)  # noqa: E731
-        assert {i: same(r) for i, r in both.items()} == {i: same(r) for i, r in by_family.items()}
-        assert sum(r.listening for r in both.values()) == connections
-        assert all(r.last_recv_ms is not None for r in both.values() if not r.listening)
-    finally:
-        diag.close()
-        for s in opened:
-            s.close()
+    assert set(both) == inodes
+    # the times move on between the two dumps (ms since): the rest is the same
+    same = lambda r: (r.state, r.local_port, r.rx_queue, r.segs_in, r.segs_out)  # noqa: E731
+    assert {i: same(r) for i, r in both.items()} == {i: same(r) for i, r in by_family.items()}
+    assert sum(r.listening for r in both.values()) == connections
+    assert all(r.last_recv_ms is not None for r in both.values() if not r.listening)
 
 
-def test_a_kernel_that_refuses_the_one_walk_request_is_asked_per_family_from_then_on(monkeypatch):
+def test_a_kernel_that_refuses_the_one_walk_request_is_asked_per_family_from_then_on(monkeypatch, own_sockets):
     """An error answer to the older request (here a real one: the kernel's to a request too short to read) makes
     the dump fall back to a request per family, for good, with the same sockets."""
     from qbfd.agent import tcpdiag
@@ -472,42 +471,29 @@ def test_a_kernel_that_refuses_the_one_walk_request_is_asked_per_family_from_the
         header = tcpdiag._NLMSGHDR.pack(16 + 8, tcpdiag.TCPDIAG_GETSOCK, tcpdiag.NLM_F_REQUEST | tcpdiag.NLM_F_DUMP, seq, 0)
         return header + bytes(8)
 
-    opened = _own_sockets()
-    diag = TcpDiag()
-    try:
-        inodes = {os.fstat(s.fileno()).st_ino for s in opened}
+    with contextlib.closing(TcpDiag()) as diag:
         good = tcpdiag.both_families_request
         monkeypatch.setattr(tcpdiag, "both_families_request", too_short)
         rows = diag.dump()
         assert not diag.both_at_once
-        assert inodes <= set(rows)
+        assert own_sockets <= set(rows)
         monkeypatch.setattr(tcpdiag, "both_families_request", good)
         diag.dump()
         assert not diag.both_at_once  # not asked again
-    finally:
-        diag.close()
-        for s in opened:
-            s.close()
 
 
-def test_a_request_the_kernel_drops_unanswered_holds_the_dump_for_the_timeout_only(monkeypatch):
+def test_a_request_the_kernel_drops_unanswered_holds_the_dump_for_the_timeout_only(monkeypatch, own_sockets):
     """A request whose header claims more bytes than were sent is dropped without an answer: after ANSWER_TIMEOUT the
     dump asks per family on a new socket and lists the sockets."""
     from qbfd.agent import tcpdiag
 
     monkeypatch.setattr(tcpdiag, "ANSWER_TIMEOUT", 0.2)
     monkeypatch.setattr(tcpdiag, "both_families_request", lambda seq=1: tcpdiag.dump_request(socket.AF_INET, seq)[:24])
-    opened = _own_sockets()
-    diag = TcpDiag()
-    try:
+    with contextlib.closing(TcpDiag()) as diag:
         started = time.monotonic()
         rows = diag.dump()
         assert time.monotonic() - started >= 0.2 and not diag.both_at_once
-        assert {os.fstat(s.fileno()).st_ino for s in opened} <= set(rows)
-    finally:
-        diag.close()
-        for s in opened:
-            s.close()
+    assert own_sockets <= set(rows)
 
 
 def test_without_sock_diag_the_tables_give_everything_but_unanswered_requests(spawn):

@@ -5,6 +5,7 @@ states are recombined only for robots whose components changed."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import signal
 import subprocess
@@ -289,6 +290,27 @@ def test_an_unencodable_message_is_isolated(failing, monkeypatch):
     assert {keys.estimate_key("r2", "a"), keys.state_key("r2"), keys.FLEET_KEY} <= session.keys_put()
 
 
+def put_observation(service, component, seq):
+    """An observation of r1/``component`` handed to the service as zenoh's thread would."""
+    obs = Observation(robot="r1", component=component, seq=seq, t=time.time(), interval=1.0, alive=True,
+                      metrics=NORMAL)
+    service._enqueue("obs", keys.obs_key("r1", component), encode(obs))
+
+
+@contextlib.asynccontextmanager
+async def draining(service):
+    """The service's intake (_drain) running on this loop, stopped and awaited on exit."""
+    service._loop = asyncio.get_running_loop()
+    service._wake, service._stop = asyncio.Event(), asyncio.Event()
+    task = asyncio.create_task(service._drain())
+    try:
+        yield
+    finally:
+        service._stop.set()
+        service._wake.set()
+        await task
+
+
 def test_a_burst_of_level_changes_publishes_costly_states_at_most_a_third_of_the_time(monkeypatch):
     """50 new components, one every 10 ms, states that take 20 ms to publish (a large robot): they are published
     at most once per 3 x 20 ms, and the last change still reaches them soon after the burst. States that cost
@@ -305,24 +327,18 @@ def test_a_burst_of_level_changes_publishes_costly_states_at_most_a_third_of_the
         return real_emit(now, **kw)
 
     async def run(n):
-        service._loop = asyncio.get_running_loop()
-        service._wake, service._stop = asyncio.Event(), asyncio.Event()
-        task = asyncio.create_task(service._drain())
-        start = time.monotonic()
-        for i in range(n):
-            obs = Observation(robot="r1", component=f"c{n}-{i}", seq=0, t=time.time(), interval=1.0, alive=True,
-                              metrics=NORMAL)
-            service._enqueue("obs", keys.obs_key("r1", f"c{n}-{i}"), encode(obs))
-            await asyncio.sleep(0.01)  # the pace of the burst
-        burst = time.monotonic() - start
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and (keys.state_key("r1") not in service._latest or len(
-                decode_robot_state(service._latest[keys.state_key("r1")]).components) < len(service.engine.components)):
-            await asyncio.sleep(0.01)  # polled with the deadline
-        settled = time.monotonic() - start - burst
-        service._stop.set()
-        service._wake.set()
-        await task
+        async with draining(service):
+            start = time.monotonic()
+            for i in range(n):
+                put_observation(service, f"c{n}-{i}", 0)
+                await asyncio.sleep(0.01)  # the pace of the burst
+            burst = time.monotonic() - start
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline and (keys.state_key("r1") not in service._latest or len(
+                    decode_robot_state(service._latest[keys.state_key("r1")]).components)
+                    < len(service.engine.components)):
+                await asyncio.sleep(0.01)  # polled with the deadline
+            settled = time.monotonic() - start - burst
         return burst, settled
 
     monkeypatch.setattr(service, "_emit_states", costly_emit)
@@ -408,28 +424,18 @@ def test_observations_of_known_components_go_before_those_of_new_ones():
     config = load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1, "slice": 0.001})
     service = DiagnoserService(session, config)
 
-    def put(component, seq):
-        obs = Observation(robot="r1", component=component, seq=seq, t=time.time(), interval=1.0, alive=True,
-                          metrics=NORMAL)
-        service._enqueue("obs", keys.obs_key("r1", component), encode(obs))
-
     async def run():
-        service._loop = asyncio.get_running_loop()
-        service._wake, service._stop = asyncio.Event(), asyncio.Event()
-        task = asyncio.create_task(service._drain())
-        put("real", 0)
-        deadline = time.monotonic() + 5.0
-        while keys.estimate_key("r1", "real") not in service._latest and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)  # polled with the deadline
-        session.puts.clear()
-        for i in range(500):
-            put(f"ghost{i}", 0)
-        put("real", 1)
-        while len(service.engine.components) < 501 and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)
-        service._stop.set()
-        service._wake.set()
-        await task
+        async with draining(service):
+            put_observation(service, "real", 0)
+            deadline = time.monotonic() + 5.0
+            while keys.estimate_key("r1", "real") not in service._latest and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)  # polled with the deadline
+            session.puts.clear()
+            for i in range(500):
+                put_observation(service, f"ghost{i}", 0)
+            put_observation(service, "real", 1)
+            while len(service.engine.components) < 501 and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
 
     asyncio.run(run())
     estimates = [k for k, _ in session.puts if k.endswith("/estimate")]
@@ -447,30 +453,20 @@ def test_a_component_created_from_the_newcomers_lane_takes_its_observations_in_o
     session = Session()
     service = DiagnoserService(session, load_config(overrides={"warmup": 0.0, "warmup_min_samples": 1}))
 
-    def put(component, seq):
-        obs = Observation(robot="r1", component=component, seq=seq, t=time.time(), interval=1.0, alive=True,
-                          metrics=NORMAL)
-        service._enqueue("obs", keys.obs_key("r1", component), encode(obs))
-
     async def run():
-        service._loop = asyncio.get_running_loop()
-        service._wake, service._stop = asyncio.Event(), asyncio.Event()
-        task = asyncio.create_task(service._drain())
-        put("new", 0)
-        put("other", 0)
-        put("new", 1)
-        deadline = time.monotonic() + 10.0
-        while ("r1", "new") not in service.engine.components and time.monotonic() < deadline:
-            await asyncio.sleep(0.001)  # polled with the deadline
-        comp = service.engine.components[("r1", "new")]
-        assert comp.last_seq == 1 and list(service._newcomers) == [keys.obs_key("r1", "other")]
-        put("new", 2)
-        while comp.last_seq != 2 and time.monotonic() < deadline:
-            await asyncio.sleep(0.001)
-        still_waiting = ("r1", "other") not in service.engine.components
-        service._stop.set()
-        service._wake.set()
-        await task
+        async with draining(service):
+            put_observation(service, "new", 0)
+            put_observation(service, "other", 0)
+            put_observation(service, "new", 1)
+            deadline = time.monotonic() + 10.0
+            while ("r1", "new") not in service.engine.components and time.monotonic() < deadline:
+                await asyncio.sleep(0.001)  # polled with the deadline
+            comp = service.engine.components[("r1", "new")]
+            assert comp.last_seq == 1 and list(service._newcomers) == [keys.obs_key("r1", "other")]
+            put_observation(service, "new", 2)
+            while comp.last_seq != 2 and time.monotonic() < deadline:
+                await asyncio.sleep(0.001)
+            still_waiting = ("r1", "other") not in service.engine.components
         return comp, still_waiting
 
     comp, still_waiting = asyncio.run(run())
