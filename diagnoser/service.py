@@ -189,7 +189,9 @@ class DiagnoserService:
         self.counters = ServiceCounters()
         self._queue: deque[tuple[str, Any, bytes]] = deque()
         #: the newcomers' lane: keys of components not tracked yet, in the order their first observation
-        #: came, taken after the queue (see _drain); their observations wait in _waiting
+        #: came, taken after the queue (see _drain); their observations wait in _waiting. A deque beside
+        #: the dict, not the dict's own order: taking a dict's first key again and again scans the slots
+        #: its deletions left, quadratic over a flood's lane
         self._newcomers: deque[str] = deque()
         #: the observations waiting in the lane, by key, in order: a key's are taken together (the first
         #: creates the component), so none of them is left behind one that goes straight to the intake
